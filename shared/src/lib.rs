@@ -1,0 +1,20 @@
+//! Sentinel's core library: everything the daemon, the clients and the offline tools share.
+//!
+//! - [`stac`]: the temporal-consistency detector's maths (overlap slices, squared-distance
+//!   matrices, MMD and KDE-based KL), built for the per-query hot path.
+//! - [`baselines`]: the non-distributional baselines of the paper (temporal min, output variance).
+//! - [`episode`]: the recorded-episode format (`sentinel.episode.v1`), readable with numpy alone.
+//! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
+//! - [`calibration`]: conformal and reference thresholds from successful rollouts.
+//! - [`metrics`]: episode-level detection metrics.
+//! - [`task`]: per-task settings (horizons, mask, STAC rules) as TOML data.
+//! - [`wire`]: the shared-memory wire format spoken between `sentineld` and its clients.
+
+pub mod baselines;
+pub mod calibration;
+pub mod episode;
+pub mod metrics;
+pub mod score;
+pub mod stac;
+pub mod task;
+pub mod wire;

@@ -1,0 +1,26 @@
+//! STAC: statistical distances between the action distributions of consecutive policy queries.
+//!
+//! One [`StacWorkspace`] per episode (or per task shape) holds every buffer the computation
+//! needs, so a query allocates nothing. Per query it
+//! 1. packs the overlap of both batches (`prev[:, k..h, kept]`, `curr[:, 0..h-k, kept]`),
+//!    centred by the pooled mean, reading the batches in place (GEMM packs its operands
+//!    anyway; centring keeps float32 squared distances free of cancellation);
+//! 2. forms the three Gram blocks with one SGEMM each and turns them into the
+//!    squared-distance matrices `Dxx`, `Dyy`, `Dxy` shared by all three distances;
+//! 3. picks `gamma` and the KDE bandwidth (median by selection, `lambda_max` by Lanczos);
+//! 4. sums the kernels with a vectorised `exp` (MMD) and a log-sum-exp (KDE KL).
+//!
+//! The formulas are those of `method-facts.md`: biased MMD^2 with diagonals, forward KL
+//! `mean_y[log p(y) - log q(y)]` and reverse KL `mean_x[log q(x) - log p(x)]` with `p` the
+//! KDE fitted on curr and `q` the KDE fitted on prev (resubstitution).
+
+mod geometry;
+mod kernels;
+mod median;
+mod settings;
+mod spectral;
+mod workspace;
+
+pub use geometry::{BatchShapeError, ChunkBatch, GeometryError, OverlapGeometry, Side};
+pub use settings::{BandwidthRule, GammaRule, RuleError, StacSettings};
+pub use workspace::{StacDistances, StacError, StacWorkspace};
