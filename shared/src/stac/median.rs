@@ -1,34 +1,169 @@
-//! The median of non-negative floats by O(n) selection.
+//! numpy's median of the pooled nonzero pairwise squared distances, in O(n) and mostly in
+//! one vectorised pass: a seeded sample of the pairs brackets the median, one filtering pass
+//! counts what lies below the bracket and keeps what lies inside, and a selection inside the
+//! bracket finds the exact value. An unlucky bracket falls back to selecting over all pairs,
+//! so the result is always exact.
 
-/// The median (numpy's: the mean of the two middle values for an even count) of
-/// non-negative floats given as their IEEE bit patterns, which order like the floats.
-/// Reorders `bits`; `None` when empty.
-pub(crate) fn median_of_nonnegative(bits: &mut [u32]) -> Option<f64> {
-    let n = bits.len();
-    if n == 0 {
-        return None;
+use super::kernels::{WindowCounts, window_filter};
+
+/// Pairs sampled to bracket the median; the bracket then holds about 6% of all pairs.
+const SAMPLES: usize = 4096;
+/// Bracket half-width in standard deviations of the sample median's rank.
+const BRACKET_SIGMAS: f64 = 4.0;
+
+/// Reusable buffers for [`PairMedian::median`].
+#[derive(Debug, Clone)]
+pub(crate) struct PairMedian {
+    sample: Vec<u32>,
+    window: Vec<u32>,
+}
+
+impl PairMedian {
+    /// Buffers for up to `max_points` pooled samples.
+    pub(crate) fn new(max_points: usize) -> Self {
+        let pairs = max_points * max_points.saturating_sub(1) / 2;
+        Self { sample: Vec::with_capacity(SAMPLES), window: vec![0; pairs] }
     }
-    let mid = n / 2;
-    let (left, upper, _) = bits.select_nth_unstable(mid);
+
+    /// The median over every pair `i < j` of `n` points of the nonzero squared distances,
+    /// where `row(i)` holds the distances from point `i` to points `i + 1..n`. `None` when
+    /// every distance is zero.
+    pub(crate) fn median<'a>(&mut self, n: usize, row: impl Fn(usize) -> &'a [f32]) -> Option<f64> {
+        let pairs = n * n.saturating_sub(1) / 2;
+        if pairs > 4 * SAMPLES
+            && let Some((lo, hi)) = self.bracket(n, &row)
+        {
+            let counts = self.filter(n, &row, lo, hi);
+            let nonzero = pairs - counts.zeros;
+            if nonzero == 0 {
+                return None;
+            }
+            let (r1, r2) = ((nonzero - 1) / 2, nonzero / 2);
+            if counts.below <= r1 && r2 < counts.below + counts.inside {
+                return Some(select_pair(&mut self.window[..counts.inside], r1 - counts.below, r2 - counts.below));
+            }
+        }
+        let counts = self.filter(n, &row, 1, u32::MAX);
+        if counts.inside == 0 {
+            return None;
+        }
+        let (r1, r2) = ((counts.inside - 1) / 2, counts.inside / 2);
+        Some(select_pair(&mut self.window[..counts.inside], r1, r2))
+    }
+
+    /// Bit patterns `lo..=hi` that contain the median with high probability.
+    fn bracket<'a>(&mut self, n: usize, row: &impl Fn(usize) -> &'a [f32]) -> Option<(u32, u32)> {
+        self.sample.clear();
+        let mut state: u64 = 0x2545_F491_4F6C_DD1D;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            ((state >> 32) as usize * n) >> 32
+        };
+        for _ in 0..3 * SAMPLES {
+            let (a, b) = (next(), next());
+            if a == b {
+                continue;
+            }
+            let (i, j) = (a.min(b), a.max(b));
+            let v = row(i)[j - i - 1].to_bits();
+            if v != 0 {
+                self.sample.push(v);
+                if self.sample.len() == SAMPLES {
+                    break;
+                }
+            }
+        }
+        let m = self.sample.len();
+        if m < SAMPLES / 2 {
+            return None;
+        }
+        let half_width = BRACKET_SIGMAS * (0.25 / m as f64).sqrt();
+        let r_lo = ((0.5 - half_width) * m as f64).floor().max(0.0) as usize;
+        let r_hi = (((0.5 + half_width) * m as f64).ceil() as usize).min(m - 1);
+        let (_, lo, right) = self.sample.select_nth_unstable(r_lo);
+        let lo = *lo;
+        let (_, hi, _) = right.select_nth_unstable(r_hi - r_lo - 1);
+        Some((lo, *hi))
+    }
+
+    fn filter<'a>(&mut self, n: usize, row: &impl Fn(usize) -> &'a [f32], lo: u32, hi: u32) -> WindowCounts {
+        let mut counts = WindowCounts::default();
+        for i in 0..n {
+            window_filter(row(i), lo, hi, &mut self.window, &mut counts);
+        }
+        counts
+    }
+}
+
+/// numpy's median from the order statistics at ranks `r1 <= r2` (equal for an odd count).
+fn select_pair(values: &mut [u32], r1: usize, r2: usize) -> f64 {
+    let (left, upper, _) = values.select_nth_unstable(r2);
     let upper = f32::from_bits(*upper) as f64;
-    if n % 2 == 1 {
-        return Some(upper);
+    if r1 == r2 {
+        return upper;
     }
-    let lower = f32::from_bits(*left.iter().max().expect("even count has a left half")) as f64;
-    Some(0.5 * (lower + upper))
+    let lower = f32::from_bits(*left.iter().max().expect("r1 < r2 leaves a left part")) as f64;
+    0.5 * (lower + upper)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn median_by_sorting(v: &[f32]) -> Option<f64> {
+        let mut nz: Vec<f64> = v.iter().filter(|&&x| x > 0.0).map(|&x| x as f64).collect();
+        if nz.is_empty() {
+            return None;
+        }
+        nz.sort_by(f64::total_cmp);
+        let m = nz.len();
+        Some(if m % 2 == 1 { nz[m / 2] } else { 0.5 * (nz[m / 2 - 1] + nz[m / 2]) })
+    }
+
+    /// Upper-triangle rows of an n x n "distance" matrix with some zeros and ties.
+    fn rows(n: usize, seed: u64) -> Vec<Vec<f32>> {
+        let mut s = seed;
+        (0..n)
+            .map(|i| {
+                (i + 1..n)
+                    .map(|_| {
+                        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        let u = (s >> 40) as u32;
+                        if u.is_multiple_of(17) { 0.0 } else { (u % 5000) as f32 * 0.25 }
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
     #[test]
-    fn matches_the_sorted_definition() {
-        let vals = [3.0f32, 0.5, 9.0, 1.0, 7.5, 2.0];
-        let mut bits: Vec<u32> = vals.iter().map(|v| v.to_bits()).collect();
-        assert_eq!(median_of_nonnegative(&mut bits), Some(2.5));
-        let mut bits: Vec<u32> = vals[..5].iter().map(|v| v.to_bits()).collect();
-        assert_eq!(median_of_nonnegative(&mut bits), Some(3.0));
-        assert_eq!(median_of_nonnegative(&mut []), None);
+    fn matches_sorting_small_and_large() {
+        for (n, seed) in [(2usize, 1u64), (3, 2), (40, 3), (200, 4), (512, 5), (513, 6)] {
+            let r = rows(n, seed);
+            let flat: Vec<f32> = r.iter().flatten().copied().collect();
+            let mut pm = PairMedian::new(n);
+            assert_eq!(pm.median(n, |i| &r[i]), median_by_sorting(&flat), "n = {n}");
+        }
+    }
+
+    #[test]
+    fn all_zero_has_no_median() {
+        let r: Vec<Vec<f32>> = (0..300).map(|i| vec![0.0; 299 - i]).collect();
+        let mut pm = PairMedian::new(300);
+        assert_eq!(pm.median(300, |i| &r[i]), None);
+    }
+
+    #[test]
+    fn scalar_and_vector_filters_agree() {
+        let v: Vec<f32> = (0..1000).map(|i| ((i * 37) % 101) as f32).collect();
+        let (lo, hi) = (10.0f32.to_bits(), 60.0f32.to_bits());
+        let (mut a, mut b) = (vec![0u32; 1000], vec![0u32; 1000]);
+        let (mut ca, mut cb) = (WindowCounts::default(), WindowCounts::default());
+        window_filter(&v, lo, hi, &mut a, &mut ca);
+        super::super::kernels::window_filter_scalar_for_tests(&v, lo, hi, &mut b, &mut cb);
+        assert_eq!((ca.zeros, ca.below, ca.inside), (cb.zeros, cb.below, cb.inside));
+        assert_eq!(a[..ca.inside], b[..cb.inside]);
     }
 }

@@ -139,8 +139,8 @@ mod tests {
             self.n
         }
         fn apply(&self, v: &[f64], out: &mut [f64]) {
-            for i in 0..self.n {
-                out[i] = (0..self.n).map(|j| self.m[i * self.n + j] * v[j]).sum();
+            for (i, o) in out[..self.n].iter_mut().enumerate() {
+                *o = (0..self.n).map(|j| self.m[i * self.n + j] * v[j]).sum();
             }
         }
     }

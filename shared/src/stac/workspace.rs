@@ -1,8 +1,8 @@
 //! The per-query STAC computation over preallocated buffers.
 
 use super::geometry::{ChunkBatch, OverlapGeometry, Side};
-use super::kernels;
-use super::median::median_of_nonnegative;
+use super::kernels::{self, SAFE_EXPONENT};
+use super::median::PairMedian;
 use super::settings::{BandwidthRule, GammaRule, StacSettings};
 use super::spectral::{LanczosBuffers, SymmetricOperator, lambda_max};
 
@@ -45,8 +45,10 @@ pub enum StacError {
 
 /// Largest magnitude accepted: squared distances of such values still fit in float32.
 const MAX_MAGNITUDE: f32 = 1e15;
-/// Below `exp(-80)` float32 sums lose their terms, so log-sum-exp then shifts by the minimum.
-const SAFE_EXPONENT: f32 = 80.0;
+
+/// Up to this overlap dimension, squared distances are summed directly (exact, and cheaper
+/// than GEMM plus the norm expansion at this size); above it they come from SGEMM.
+const DIRECT_MAX_DIM: usize = 96;
 
 /// Every buffer one STAC evaluation needs, allocated once for a geometry and a maximum
 /// batch size, then reused: [`StacWorkspace::distances`] allocates nothing.
@@ -69,7 +71,9 @@ pub struct StacWorkspace {
     own: Vec<f64>,
     cross_row: Vec<f64>,
     cross_col: Vec<f64>,
-    pairs: Vec<u32>,
+    /// Transposed pack `D x n` for the direct distance kernel (small `D` only).
+    zt: Vec<f32>,
+    median: PairMedian,
     lanczos: LanczosBuffers,
 }
 
@@ -113,7 +117,8 @@ impl StacWorkspace {
             own: vec![0.0; n],
             cross_row: vec![0.0; max_batch],
             cross_col: vec![0.0; max_batch],
-            pairs: Vec::with_capacity(n * (n - 1) / 2),
+            zt: vec![0.0; if d <= DIRECT_MAX_DIM { n * d } else { 0 }],
+            median: PairMedian::new(n),
             lanczos: LanczosBuffers::new(lanczos_dim),
             geometry,
             max_batch,
@@ -181,11 +186,17 @@ impl StacWorkspace {
         let (b1, b2) = (prev_rows.len(), curr_rows.len());
         let d = self.geometry.dim();
 
-        self.pack(prev, prev_rows, curr, curr_rows)?;
-        self.gram_blocks(b1, b2);
-
+        let direct = d <= DIRECT_MAX_DIM && d <= b1 + b2;
+        self.pack(prev, prev_rows, curr, curr_rows, direct)?;
+        if !direct {
+            self.gram_blocks(b1, b2);
+        }
         let lambda = if settings.needs_max_eig() { self.pooled_lambda_max(b1, b2) } else { f64::NAN };
-        self.squared_distances(b1, b2);
+        if direct {
+            self.direct_squared_distances(b1, b2);
+        } else {
+            self.squared_distances(b1, b2);
+        }
 
         let gamma = match settings.mmd_gamma {
             GammaRule::InverseDim => 1.0 / d as f64,
@@ -210,12 +221,14 @@ impl StacWorkspace {
     }
 
     /// Packs both overlaps into `z`, centred by their pooled mean, and checks every value.
+    /// With `transposed`, also writes the `D x n` transpose for the direct kernel.
     fn pack(
         &mut self,
         prev: ChunkBatch<'_>,
         prev_rows: Rows<'_>,
         curr: ChunkBatch<'_>,
         curr_rows: Rows<'_>,
+        transposed: bool,
     ) -> Result<(), StacError> {
         let g = &self.geometry;
         let (steps, a, kept) = (g.overlap_steps(), g.action_dim(), g.kept());
@@ -253,6 +266,12 @@ impl StacWorkspace {
                         *o = (v as f64 - mu) as f32;
                     }
                 }
+                if transposed {
+                    let n = prev_rows.len() + curr_rows.len();
+                    for (c, &v) in dst.iter().enumerate() {
+                        self.zt[c * n + row] = v;
+                    }
+                }
                 row += 1;
             }
         }
@@ -266,7 +285,7 @@ impl StacWorkspace {
                 for t in 0..steps {
                     for &c in kept {
                         let value = chunk[(first + t) * a + c];
-                        if !(value.abs() <= MAX_MAGNITUDE) {
+                        if value.is_nan() || value.abs() > MAX_MAGNITUDE {
                             return Err(StacError::NonFinite { side, sample, step: first + t, dim: c, value });
                         }
                     }
@@ -396,17 +415,50 @@ impl StacWorkspace {
         }
     }
 
+    /// The same matrices as [`Self::squared_distances`] from register-tiled dot products
+    /// of the packs (no SGEMM: at small `D` its overheads dominate). Tiles that start left
+    /// of the diagonal spill into the unused lower triangle; the diagonal is reset to 0.
+    fn direct_squared_distances(&mut self, b1: usize, b2: usize) {
+        let n = b1 + b2;
+        let d = self.geometry.dim();
+        let (z, zt) = (&self.z[..n * d], &self.zt[..n * d]);
+        for i in 0..n {
+            self.norms[i] = z[i * d..(i + 1) * d].iter().map(|v| v * v).sum();
+        }
+        let g = &mut self.gram[..n * n];
+        const ROWS: usize = 4;
+        const TILE: usize = kernels::TILE_COLS;
+        for (start, end) in [(0, b1), (b1, n)] {
+            let mut i = start;
+            while i < end {
+                let rows = ROWS.min(end - i);
+                // Start on a tile boundary of the block so only its last tile is ragged.
+                let j0 = start + (i + 1 - start) / TILE * TILE;
+                if i + 1 < end {
+                    kernels::sq_dist_block(z, d, i, rows, zt, n, j0, end, &self.norms, &mut g[i * n + j0..], n);
+                }
+                i += rows;
+            }
+        }
+        kernels::sq_dist_block(z, d, 0, b1, zt, n, b1, n, &self.norms, &mut g[b1..], n);
+        for i in 0..n {
+            g[i * n + i] = 0.0;
+        }
+        let col_min = &mut self.col_min[..b2];
+        col_min.fill(f32::INFINITY);
+        for i in 0..b1 {
+            let row = &g[i * n + b1..i * n + n];
+            self.row_min[i] = kernels::row_min(row);
+            kernels::min_into(col_min, row);
+        }
+    }
+
     /// numpy's median of the pooled nonzero squared pairwise distances (each pair once).
     fn median_pooled_distance(&mut self, b1: usize, b2: usize) -> Option<f64> {
         let n = b1 + b2;
         let g = &self.gram;
-        self.pairs.clear();
-        for i in 0..n {
-            // Row i past the diagonal: Dxx then Dxy for a prev row, Dyy for a curr row.
-            let row = &g[i * n + i + 1..i * n + n];
-            self.pairs.extend(row.iter().filter(|&&v| v > 0.0).map(|v| v.to_bits()));
-        }
-        median_of_nonnegative(&mut self.pairs)
+        // Row i past the diagonal: Dxx then Dxy for a prev row, Dyy for a curr row.
+        self.median.median(n, |i| &g[i * n + i + 1..i * n + n])
     }
 
     /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
@@ -441,8 +493,8 @@ impl StacWorkspace {
                 cross += ra;
                 self.cross_row[i] = rb.ln();
             }
-            for j in 0..b2 {
-                self.cross_col[j] = (cross_cols[j] as f64).ln();
+            for (out, &c) in self.cross_col[..b2].iter_mut().zip(cross_cols.iter()) {
+                *out = (c as f64).ln();
             }
         } else {
             let spare = &mut self.spare_acc[..b2];
