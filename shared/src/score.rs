@@ -1,1 +1,406 @@
-//! TODO: filled in by its owner.
+//! Scoring a recorded episode query by query: STAC distances, baselines, per-query scalars,
+//! and their cumulative scores.
+//!
+//! Query 0 has no previous batch: its STAC distances (and `gamma`, `bandwidth`) are 0, and so is
+//! `temporal_min` (it needs the previous executed chunk). `output_variance` and the scalars count
+//! from query 0. Every cumulative score adds `max(value, 0)` per query ([`CumulativeScore`]).
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+use crate::baselines;
+use crate::episode::Episode;
+use crate::stac::{ChunkBatch, GeometryError, OverlapGeometry, StacError, StacSettings, StacWorkspace};
+
+/// A detector whose per-query value is cumulated and thresholded.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Detector {
+    /// STAC, MMD^2.
+    StacMmd,
+    /// STAC, forward KL `KL(curr || prev)`.
+    StacKlForward,
+    /// STAC, reverse KL `KL(prev || curr)`.
+    StacKlReverse,
+    /// Temporal non-distributional min (needs `executed.npy`).
+    TemporalMin,
+    /// Variance of the sampled chunks.
+    OutputVariance,
+    /// A per-query scalar of `scalars.npy`, by name.
+    Scalar(String),
+}
+
+/// A name that is not a detector.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown detector {0:?}; expected one of {names}, or scalar_<name>", names = Detector::FIXED_NAMES.join(", "))]
+pub struct UnknownDetector(pub String);
+
+impl Detector {
+    /// The names of the detectors other than scalars.
+    pub const FIXED_NAMES: [&'static str; 5] =
+        ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance"];
+
+    /// The three STAC detectors.
+    pub const STAC: [Detector; 3] = [Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
+
+    /// Whether this is one of the STAC distances.
+    pub fn is_stac(&self) -> bool {
+        matches!(self, Detector::StacMmd | Detector::StacKlForward | Detector::StacKlReverse)
+    }
+
+    /// The key of a STAC distance in `sentinel score --json` (`mmd`, `kl_forward`, `kl_reverse`);
+    /// the detector name for the others.
+    pub fn score_key(&self) -> String {
+        match self {
+            Detector::StacMmd => "mmd".into(),
+            Detector::StacKlForward => "kl_forward".into(),
+            Detector::StacKlReverse => "kl_reverse".into(),
+            other => other.to_string(),
+        }
+    }
+}
+
+impl fmt::Display for Detector {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Detector::StacMmd => f.write_str("stac_mmd"),
+            Detector::StacKlForward => f.write_str("stac_kl_forward"),
+            Detector::StacKlReverse => f.write_str("stac_kl_reverse"),
+            Detector::TemporalMin => f.write_str("temporal_min"),
+            Detector::OutputVariance => f.write_str("output_variance"),
+            Detector::Scalar(name) => write!(f, "scalar_{name}"),
+        }
+    }
+}
+
+impl FromStr for Detector {
+    type Err = UnknownDetector;
+    fn from_str(s: &str) -> Result<Self, UnknownDetector> {
+        match s {
+            "stac_mmd" => Ok(Detector::StacMmd),
+            "stac_kl_forward" => Ok(Detector::StacKlForward),
+            "stac_kl_reverse" => Ok(Detector::StacKlReverse),
+            "temporal_min" => Ok(Detector::TemporalMin),
+            "output_variance" => Ok(Detector::OutputVariance),
+            other => match other.strip_prefix("scalar_") {
+                Some(name) if !name.is_empty() => Ok(Detector::Scalar(name.to_string())),
+                _ => Err(UnknownDetector(other.to_string())),
+            },
+        }
+    }
+}
+
+impl Serialize for Detector {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for Detector {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// The cumulative score `eta` of one detector over an episode: the sum of `max(value, 0)`.
+///
+/// KL estimates can dip below 0 by estimator noise; clamping keeps `eta` non-decreasing, as
+/// the conformal guarantee assumes. A NaN value adds nothing (`f64::max` ignores NaN).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CumulativeScore {
+    total: f64,
+    queries: usize,
+}
+
+impl CumulativeScore {
+    /// A score of 0 before any query.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Adds one query's value; returns the new cumulative score.
+    pub fn add(&mut self, value: f64) -> f64 {
+        self.total += value.max(0.0);
+        self.queries += 1;
+        self.total
+    }
+    /// The cumulative score so far.
+    pub fn value(&self) -> f64 {
+        self.total
+    }
+    /// How many values were added.
+    pub fn queries(&self) -> usize {
+        self.queries
+    }
+    /// Back to 0, for a new episode.
+    pub fn reset(&mut self) {
+        *self = Self::default();
+    }
+}
+
+/// How an episode is scored.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ScoreOptions {
+    /// STAC kernel rules.
+    pub settings: StacSettings,
+    /// Kept action dims (`None`: all).
+    pub mask: Option<Vec<usize>>,
+    /// Compare `samples` of the stored samples per query, drawn without replacement,
+    /// independently for prev and curr (`None`, or the stored count: all of them).
+    pub samples: Option<usize>,
+    /// Seed of the sub-sampling (ChaCha8, re-seeded per episode).
+    pub seed: u64,
+}
+
+/// The per-query values and cumulative scores of one episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeScores {
+    /// Number of queries `Q`.
+    pub queries: usize,
+    /// Samples per query compared.
+    pub samples: usize,
+    /// MMD kernel scale per query (0 at query 0).
+    pub gamma: Vec<f64>,
+    /// KDE bandwidth per query (0 at query 0).
+    pub bandwidth: Vec<f64>,
+    /// Raw per-query value of each detector (STAC distances unclamped).
+    pub values: BTreeMap<Detector, Vec<f64>>,
+    /// Cumulative score of each detector after each query.
+    pub scores: BTreeMap<Detector, Vec<f64>>,
+    /// When sub-sampled: the stored sample indices compared at each query, `(prev, curr)`
+    /// (`prev` empty at query 0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rows: Option<Vec<(Vec<usize>, Vec<usize>)>>,
+}
+
+impl EpisodeScores {
+    /// The terminal (= largest) cumulative score of a detector.
+    pub fn terminal(&self, detector: &Detector) -> Option<f64> {
+        self.scores.get(detector).and_then(|s| s.last().copied())
+    }
+
+    /// The first query whose cumulative score raises the alarm, if any.
+    pub fn first_alarm(&self, detector: &Detector, alarm: impl Fn(f64) -> bool) -> Option<usize> {
+        self.scores.get(detector)?.iter().position(|&s| alarm(s))
+    }
+}
+
+/// Why an episode could not be scored.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScoreError {
+    /// The mask does not fit the episode's actions.
+    #[error("episode.json (h, k, action_dim) with the mask: {0}")]
+    Geometry(#[from] GeometryError),
+    /// More samples requested than stored.
+    #[error(
+        "actions.npy stores {stored} samples per query, fewer than the {requested} to compare (--samples / task batch)"
+    )]
+    Samples { requested: usize, stored: usize },
+    /// STAC rejected a query's batches.
+    #[error("actions.npy, query {query}: {source}")]
+    Stac {
+        query: usize,
+        #[source]
+        source: StacError,
+    },
+}
+
+/// Scores episodes one after another, reusing its STAC workspace and buffers while the
+/// geometry and batch size stay the same.
+#[derive(Debug, Default)]
+pub struct EpisodeScorer {
+    workspace: Option<StacWorkspace>,
+    perm_prev: Vec<usize>,
+    perm_curr: Vec<usize>,
+    gathered: Vec<f32>,
+}
+
+/// Draws `b` of `perm.len()` indices without replacement: a partial Fisher-Yates shuffle of a
+/// buffer that stays a permutation, so nothing is allocated per draw.
+fn draw(rng: &mut ChaCha8Rng, perm: &mut [usize], b: usize) {
+    let n = perm.len();
+    for i in 0..b {
+        let j = rng.random_range(i..n);
+        perm.swap(i, j);
+    }
+}
+
+impl EpisodeScorer {
+    /// A scorer with no buffers yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Scores every query of `episode`.
+    pub fn score(&mut self, episode: &Episode, options: &ScoreOptions) -> Result<EpisodeScores, ScoreError> {
+        let meta = &episode.meta;
+        let geometry = OverlapGeometry::new(meta.h, meta.k, meta.action_dim, options.mask.as_deref())?;
+        let stored = episode.batch;
+        let b = options.samples.unwrap_or(stored);
+        if b > stored || b == 0 {
+            return Err(ScoreError::Samples { requested: b, stored });
+        }
+        let subsample = b < stored;
+        let reuse = self.workspace.as_ref().is_some_and(|w| *w.geometry() == geometry && w.max_batch() == b);
+        if !reuse {
+            self.workspace = Some(StacWorkspace::new(geometry.clone(), b));
+        }
+        let ws = self.workspace.as_mut().expect("just created");
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+        self.perm_prev.clear();
+        self.perm_prev.extend(0..stored);
+        self.perm_curr.clear();
+        self.perm_curr.extend(0..stored);
+        let chunk = geometry.chunk_len();
+
+        let q_count = episode.queries;
+        let mut detectors = vec![Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
+        if episode.executed.is_some() {
+            detectors.push(Detector::TemporalMin);
+        }
+        detectors.push(Detector::OutputVariance);
+        detectors.extend(meta.scalars.iter().map(|s| Detector::Scalar(s.clone())));
+        let mut values: Vec<Vec<f64>> = detectors.iter().map(|_| Vec::with_capacity(q_count)).collect();
+        let mut gamma = Vec::with_capacity(q_count);
+        let mut bandwidth = Vec::with_capacity(q_count);
+        let mut rows = subsample.then(|| Vec::with_capacity(q_count));
+
+        for q in 0..q_count {
+            let curr_all = ChunkBatch::new(episode.query_batch(q), stored, &geometry).expect("episode shape checked");
+            let mut d = crate::stac::StacDistances::default();
+            let mut prev_rows: &[usize] = &[];
+            if q > 0 {
+                let prev_all =
+                    ChunkBatch::new(episode.query_batch(q - 1), stored, &geometry).expect("episode shape checked");
+                d = if subsample {
+                    draw(&mut rng, &mut self.perm_prev, b);
+                    draw(&mut rng, &mut self.perm_curr, b);
+                    prev_rows = &self.perm_prev[..b];
+                    ws.distances_of_rows(prev_all, prev_rows, curr_all, &self.perm_curr[..b], &options.settings)
+                } else {
+                    ws.distances(prev_all, curr_all, &options.settings)
+                }
+                .map_err(|source| ScoreError::Stac { query: q, source })?;
+            } else if subsample {
+                draw(&mut rng, &mut self.perm_curr, b);
+            }
+            // The baselines see the same current samples as STAC.
+            let curr = if subsample {
+                self.gathered.clear();
+                for &r in &self.perm_curr[..b] {
+                    self.gathered.extend_from_slice(curr_all.chunk(r));
+                }
+                ChunkBatch::new(&self.gathered, b, &geometry).expect("gathered b chunks")
+            } else {
+                curr_all
+            };
+            if let Some(rows) = rows.as_mut() {
+                rows.push((prev_rows.to_vec(), self.perm_curr[..b].to_vec()));
+            }
+            gamma.push(if q > 0 { d.gamma } else { 0.0 });
+            bandwidth.push(if q > 0 { d.bandwidth } else { 0.0 });
+            for (det, out) in detectors.iter().zip(values.iter_mut()) {
+                let v = match det {
+                    Detector::StacMmd => d.mmd,
+                    Detector::StacKlForward => d.kl_forward,
+                    Detector::StacKlReverse => d.kl_reverse,
+                    Detector::TemporalMin => match (q, episode.executed_chunk(q.wrapping_sub(1))) {
+                        (0, _) | (_, None) => 0.0,
+                        (_, Some(prev_exec)) => baselines::temporal_min(prev_exec, curr, &geometry),
+                    },
+                    Detector::OutputVariance => baselines::output_variance(curr, &geometry),
+                    Detector::Scalar(name) => {
+                        let s = meta.scalars.iter().position(|n| n == name).expect("named in meta");
+                        episode.scalar(q, s).map_or(0.0, f64::from)
+                    }
+                };
+                out.push(v);
+            }
+        }
+        debug_assert_eq!(chunk, episode.chunk_len());
+
+        let mut value_map = BTreeMap::new();
+        let mut score_map = BTreeMap::new();
+        for (det, vals) in detectors.into_iter().zip(values) {
+            let mut acc = CumulativeScore::new();
+            score_map.insert(det.clone(), vals.iter().map(|&v| acc.add(v)).collect());
+            value_map.insert(det, vals);
+        }
+        Ok(EpisodeScores { queries: q_count, samples: b, gamma, bandwidth, values: value_map, scores: score_map, rows })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::EpisodeMeta;
+
+    #[test]
+    fn detector_names_round_trip() {
+        for name in Detector::FIXED_NAMES.iter().copied().chain(["scalar_ddpm_loss"]) {
+            assert_eq!(name.parse::<Detector>().unwrap().to_string(), name);
+        }
+        assert!("scalar_".parse::<Detector>().is_err());
+        assert!("stac".parse::<Detector>().is_err());
+    }
+
+    #[test]
+    fn cumulative_score_clamps_and_never_decreases() {
+        let mut s = CumulativeScore::new();
+        assert_eq!(s.add(1.5), 1.5);
+        assert_eq!(s.add(-0.25), 1.5);
+        assert_eq!(s.add(f64::NAN), 1.5);
+        assert_eq!(s.add(0.5), 2.0);
+        assert_eq!(s.queries(), 4);
+        s.reset();
+        assert_eq!(s.value(), 0.0);
+    }
+
+    fn episode(q: usize, b: usize) -> Episode {
+        let meta = EpisodeMeta::new("t", 4, 2, 2, 10.0);
+        let actions = (0..q * b * 8).map(|i| ((i * 7919) % 101) as f32 / 10.0).collect();
+        Episode { meta, batch: b, queries: q, actions, executed: None, scalars: None, frames: None }
+    }
+
+    #[test]
+    fn scores_start_at_zero_and_accumulate() {
+        let ep = episode(5, 6);
+        let s = EpisodeScorer::new().score(&ep, &ScoreOptions::default()).unwrap();
+        assert_eq!(s.queries, 5);
+        for det in Detector::STAC {
+            let (v, c) = (&s.values[&det], &s.scores[&det]);
+            assert_eq!((v[0], c[0]), (0.0, 0.0));
+            assert!(c.windows(2).all(|w| w[1] >= w[0]));
+            let sum: f64 = v.iter().map(|x| x.max(0.0)).sum();
+            assert!((c[4] - sum).abs() < 1e-12);
+        }
+        assert!(!s.scores.contains_key(&Detector::TemporalMin));
+        assert!(s.rows.is_none());
+    }
+
+    #[test]
+    fn subsampling_is_seeded_and_without_replacement() {
+        let ep = episode(4, 10);
+        let opts = ScoreOptions { samples: Some(6), seed: 3, ..Default::default() };
+        let mut scorer = EpisodeScorer::new();
+        let a = scorer.score(&ep, &opts).unwrap();
+        let b = scorer.score(&ep, &opts).unwrap();
+        assert_eq!(a, b);
+        let rows = a.rows.as_ref().unwrap();
+        for (q, (prev, curr)) in rows.iter().enumerate() {
+            assert_eq!(prev.len(), if q == 0 { 0 } else { 6 });
+            let mut c = curr.clone();
+            c.sort_unstable();
+            c.dedup();
+            assert_eq!(c.len(), 6);
+        }
+        let other = scorer.score(&ep, &ScoreOptions { seed: 4, ..opts.clone() }).unwrap();
+        assert_ne!(other.rows, a.rows);
+        let err = scorer.score(&ep, &ScoreOptions { samples: Some(11), ..opts }).unwrap_err();
+        assert!(matches!(err, ScoreError::Samples { requested: 11, stored: 10 }));
+    }
+}
