@@ -308,9 +308,9 @@ impl EpisodeScorer {
                     Detector::StacMmd => d.mmd,
                     Detector::StacKlForward => d.kl_forward,
                     Detector::StacKlReverse => d.kl_reverse,
-                    Detector::TemporalMin => match (q, episode.executed_chunk(q.wrapping_sub(1))) {
-                        (0, _) | (_, None) => 0.0,
-                        (_, Some(prev_exec)) => baselines::temporal_min(prev_exec, curr, &geometry),
+                    Detector::TemporalMin => match q.checked_sub(1).and_then(|p| episode.executed_chunk(p)) {
+                        None => 0.0,
+                        Some(prev_exec) => baselines::temporal_min(prev_exec, curr, &geometry),
                     },
                     Detector::OutputVariance => baselines::output_variance(curr, &geometry),
                     Detector::Scalar(name) => {
@@ -380,6 +380,12 @@ mod tests {
         }
         assert!(!s.scores.contains_key(&Detector::TemporalMin));
         assert!(s.rows.is_none());
+        let mut ep = ep;
+        ep.executed = Some(vec![0.5; 5 * 8]);
+        let s = EpisodeScorer::new().score(&ep, &ScoreOptions::default()).unwrap();
+        let tm = &s.values[&Detector::TemporalMin];
+        assert_eq!(tm[0], 0.0);
+        assert!(tm[1..].iter().all(|&v| v > 0.0));
     }
 
     #[test]

@@ -1,1 +1,54 @@
-fn main() {}
+//! `sentinel`: Sentinel's offline tools for recorded rollouts.
+//!
+//! - `sentinel score EPISODE` prints per-query STAC distances and cumulative scores;
+//! - `sentinel calibrate EPISODES... --out FILE` writes alarm thresholds from successful episodes;
+//! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots).
+
+mod batch;
+mod calibrate;
+mod evaluate;
+mod plots;
+mod score;
+mod settings;
+mod table;
+
+use clap::{Parser, Subcommand};
+
+/// Sentinel's offline tools: score, calibrate and evaluate recorded rollouts.
+#[derive(Debug, Parser)]
+#[command(name = "sentinel", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// The subcommands; each lives in its own module.
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print the per-query STAC distances and cumulative scores of one episode.
+    Score(score::Args),
+    /// Compute alarm thresholds from the successful episodes and write a calibration file.
+    Calibrate(calibrate::Args),
+    /// Evaluate detectors on labelled episodes against a calibration file.
+    Evaluate(evaluate::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Score(args) => score::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
+        Command::Evaluate(args) => evaluate::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Creates (or brings up to date) the Python virtualenv `.venv` in the repository root with the
+# pinned tools Sentinel's scripts and tests use. Idempotent: a second run with the same pins
+# does nothing. Prints the interpreter path last.
+#   scripts/python-env.sh            # create / update
+#   PYTHON=python3.11 scripts/python-env.sh
+set -euo pipefail
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.venv"
+python="${PYTHON:-python3}"
+# Pinned versions with CPython 3.11 wheels.
+pins=(numpy==2.3.5 scikit-learn==1.7.2 pytest==8.4.2)
+stamp="$venv/.sentinel-pins"
+want="${pins[*]}"
+
+if [[ ! -x "$venv/bin/python" ]]; then
+    "$python" -m venv "$venv"
+fi
+if [[ ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${pins[@]}"
+    printf '%s' "$want" > "$stamp"
+fi
+echo "$venv/bin/python"

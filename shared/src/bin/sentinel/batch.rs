@@ -1,0 +1,147 @@
+//! Finding episodes under the paths given, and scoring many of them with a progress bar.
+//! A bad episode is listed with its error; the others are still processed.
+
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use sentinel_core::episode::{ACTIONS_FILE, Episode, EpisodeMeta, META_FILE};
+use sentinel_core::score::{EpisodeScorer, EpisodeScores};
+
+use crate::settings::Setup;
+
+/// An episode that could not be used, and why.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Failure {
+    /// The episode directory (or the path given).
+    pub path: PathBuf,
+    /// The error, with the file and field at fault.
+    pub error: String,
+}
+
+/// A scored episode.
+pub struct Scored {
+    /// The episode directory.
+    pub path: PathBuf,
+    /// Its metadata.
+    pub meta: EpisodeMeta,
+    /// Its per-query values and cumulative scores.
+    pub scores: EpisodeScores,
+}
+
+/// Whether a directory holds an episode (or what is left of one).
+fn is_episode_dir(dir: &Path) -> bool {
+    dir.join(META_FILE).exists() || dir.join(ACTIONS_FILE).exists()
+}
+
+/// Directories being written by `Episode::save_atomic`.
+fn is_partial(dir: &Path) -> bool {
+    dir.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains(".partial-"))
+}
+
+fn walk(dir: &Path, found: &mut Vec<PathBuf>, failures: &mut Vec<Failure>) {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) => {
+            failures.push(Failure { path: dir.to_path_buf(), error: format!("cannot list directory: {e}") });
+            return;
+        }
+    };
+    let mut dirs: Vec<PathBuf> =
+        entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir() && !is_partial(p)).collect();
+    dirs.sort();
+    for d in dirs {
+        if is_episode_dir(&d) {
+            found.push(d);
+        } else {
+            walk(&d, found, failures);
+        }
+    }
+}
+
+/// The episode directories named by `inputs`: each is an episode directory, or a folder
+/// searched recursively for them. Sorted within each folder; duplicates removed.
+pub fn discover(inputs: &[PathBuf]) -> (Vec<PathBuf>, Vec<Failure>) {
+    let mut found = Vec::new();
+    let mut failures = Vec::new();
+    for input in inputs {
+        if !input.exists() {
+            failures.push(Failure { path: input.clone(), error: "does not exist".into() });
+        } else if !input.is_dir() {
+            failures
+                .push(Failure { path: input.clone(), error: "is not a directory (an episode is a directory)".into() });
+        } else if is_episode_dir(input) {
+            found.push(input.clone());
+        } else {
+            let before = found.len();
+            walk(input, &mut found, &mut failures);
+            if found.len() == before {
+                failures.push(Failure {
+                    path: input.clone(),
+                    error: format!("no episodes found (no directory with {META_FILE} in it or below)"),
+                });
+            }
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    found.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
+    (found, failures)
+}
+
+/// A progress bar over `n` episodes on stderr (hidden when stderr is not a terminal).
+pub fn progress(n: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(n as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} ({eta} left) {wide_msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// Loads and scores every episode; `keep` decides from the metadata whether an episode is
+/// wanted (`Err(reason)`: skipped, with the reason counted by the caller).
+pub fn score_all(
+    paths: &[PathBuf],
+    setup: &Setup,
+    what: &str,
+    mut keep: impl FnMut(&EpisodeMeta) -> Result<(), String>,
+) -> (Vec<Scored>, Vec<Failure>, Vec<(PathBuf, String)>) {
+    let bar = progress(paths.len(), what);
+    let mut scorer = EpisodeScorer::new();
+    let options = setup.options();
+    let (mut scored, mut failures, mut skipped) = (Vec::new(), Vec::new(), Vec::new());
+    for path in paths {
+        bar.set_message(path.display().to_string());
+        let result = Episode::load(path).map_err(|e| e.to_string()).and_then(|ep| {
+            if let Err(reason) = keep(&ep.meta) {
+                return Ok(Err(reason));
+            }
+            setup.check_episode(&ep.meta).map_err(|e| e.to_string())?;
+            let scores = scorer.score(&ep, &options).map_err(|e| e.to_string())?;
+            Ok(Ok(Scored { path: path.clone(), meta: ep.meta, scores }))
+        });
+        match result {
+            Ok(Ok(s)) => scored.push(s),
+            Ok(Err(reason)) => skipped.push((path.clone(), reason)),
+            Err(error) => {
+                bar.suspend(|| eprintln!("error: {}: {error}", path.display()));
+                failures.push(Failure { path: path.clone(), error });
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    (scored, failures, skipped)
+}
+
+/// Prints the failures (stderr) and says how many episodes were not processed.
+pub fn report_failures(failures: &[Failure], processed: usize) {
+    if failures.is_empty() {
+        return;
+    }
+    eprintln!("{} input(s) could not be processed ({processed} processed):", failures.len());
+    for f in failures {
+        eprintln!("  {}: {}", f.path.display(), f.error);
+    }
+}

@@ -1,0 +1,163 @@
+//! `sentinel calibrate EPISODES... --out FILE`: thresholds from the successful episodes.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Result, bail};
+use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule};
+use sentinel_core::score::Detector;
+
+use crate::batch;
+use crate::settings::StacArgs;
+use crate::table::{Table, num};
+
+/// Flags of `sentinel calibrate`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Episode directories, or folders containing them (only successful episodes are used).
+    #[arg(required = true)]
+    pub episodes: Vec<PathBuf>,
+    /// Target false-alarm rate.
+    #[arg(long, default_value_t = 0.05)]
+    pub delta: f64,
+    /// conformal: the paper's ceil((M+1)(1-delta))-th smallest terminal score, alarm on >;
+    /// reference: numpy's linear quantile at 1-delta, alarm on >= (the authors' code).
+    #[arg(long, default_value = "conformal", value_parser = parse_rule)]
+    pub quantile: QuantileRule,
+    /// Where to write the calibration file (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Exit with an error if any episode could not be processed.
+    #[arg(long)]
+    pub strict: bool,
+    #[command(flatten)]
+    pub stac: StacArgs,
+}
+
+fn parse_rule(s: &str) -> Result<QuantileRule, String> {
+    s.parse().map_err(|e: sentinel_core::calibration::CalibrationError| e.to_string())
+}
+
+pub fn run(args: Args) -> Result<ExitCode> {
+    if !(args.delta > 0.0 && args.delta < 1.0) {
+        bail!("--delta {} is not in (0, 1)", args.delta);
+    }
+    let setup = args.stac.resolve()?;
+    let (paths, mut failures) = batch::discover(&args.episodes);
+    let (scored, load_failures, skipped) =
+        batch::score_all(&paths, &setup, "calibrate", |meta| match (meta.success, meta.aborted) {
+            (Some(true), false) => Ok(()),
+            (Some(true), true) => Err("aborted".into()),
+            (Some(false), _) => Err("failed".into()),
+            (None, _) => Err("unlabelled".into()),
+        });
+    failures.extend(load_failures);
+    batch::report_failures(&failures, scored.len() + skipped.len());
+    if scored.is_empty() {
+        bail!(
+            "no successful episode could be scored ({} found, {} skipped as failed/unlabelled/aborted, {} with errors)",
+            paths.len(),
+            skipped.len(),
+            failures.len()
+        );
+    }
+
+    let task = match &setup.task {
+        Some(t) => t.name.clone(),
+        None => {
+            let mut names: Vec<&str> = scored.iter().map(|s| s.meta.task.as_str()).collect();
+            names.sort_unstable();
+            names.dedup();
+            if names.len() > 1 {
+                eprintln!("warning: episodes of several tasks ({}); calibrating them together", names.join(", "));
+            }
+            names.join("+")
+        }
+    };
+    if let Some(t) = &setup.task
+        && let Some(other) = scored.iter().find(|s| s.meta.task != t.name)
+    {
+        eprintln!(
+            "warning: {} is recorded for task {:?}, calibrating as {:?}",
+            other.path.display(),
+            other.meta.task,
+            t.name
+        );
+    }
+
+    // Detectors every episode has (temporal_min needs executed.npy, scalars must be recorded).
+    let mut detectors: Vec<Detector> = scored[0].scores.scores.keys().cloned().collect();
+    let mut dropped = Vec::new();
+    detectors.retain(|d| {
+        let all = scored.iter().all(|s| s.scores.scores.contains_key(d));
+        if !all {
+            dropped.push(d.to_string());
+        }
+        all
+    });
+    if !dropped.is_empty() {
+        eprintln!("note: not calibrated (missing in some episodes): {}", dropped.join(", "));
+    }
+
+    let m = scored.len();
+    let mut thresholds = BTreeMap::new();
+    let mut table = Table::new(["detector", "episodes", "min", "median", "max", "threshold"]);
+    let mut too_few = None;
+    for d in &detectors {
+        let terminal: Vec<f64> = scored.iter().map(|s| s.scores.terminal(d).unwrap_or(0.0)).collect();
+        let t = args.quantile.threshold(&terminal, args.delta)?;
+        too_few = too_few.or(t.too_few_episodes());
+        let mut sorted = terminal.clone();
+        sorted.sort_by(f64::total_cmp);
+        table.row(vec![
+            d.to_string(),
+            m.to_string(),
+            num(sorted.first().copied()),
+            num(Some(sentinel_core::calibration::reference_quantile(&sorted, 0.5))),
+            num(sorted.last().copied()),
+            num(Some(t.value)),
+        ]);
+        thresholds.insert(d.to_string(), t.value);
+    }
+
+    let file = CalibrationFile {
+        format: CALIBRATION_FORMAT.into(),
+        task,
+        delta: args.delta,
+        quantile: args.quantile,
+        episodes: m,
+        samples: setup.samples,
+        seed: setup.samples.map(|_| setup.seed),
+        stac: setup.stac.clone(),
+        thresholds,
+    };
+    file.save(&args.out)?;
+
+    let rule = match args.quantile {
+        QuantileRule::Conformal => format!(
+            "conformal rank ceil((M+1)(1-delta)) = {} of M = {m}, alarm when score > threshold",
+            sentinel_core::calibration::conformal_rank(m, args.delta)
+        ),
+        QuantileRule::Reference => {
+            format!("numpy linear quantile at {}, alarm when score >= threshold", 1.0 - args.delta)
+        }
+    };
+    println!(
+        "calibrated {} on {m} successful episodes ({} skipped: failed, unlabelled or aborted), delta = {}",
+        file.task,
+        skipped.len(),
+        args.delta
+    );
+    println!("{rule}");
+    println!("settings: {}\n", setup.describe());
+    print!("{}", table.render());
+    if let Some(msg) = too_few {
+        println!("\nWARNING: {msg}");
+    }
+    println!("\nwrote {}", args.out.display());
+    if args.strict && !failures.is_empty() {
+        bail!("{} input(s) could not be processed (--strict)", failures.len());
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,235 @@
+//! `sentinel evaluate --calibration FILE EPISODES...`: detection metrics on labelled episodes.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use sentinel_core::calibration::CalibrationFile;
+use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
+use sentinel_core::score::Detector;
+use serde_json::{Map, Value, json};
+
+use crate::batch::{self, Scored};
+use crate::plots::{self, PlotFormat};
+use crate::settings::Setup;
+use crate::table::{Table, num};
+
+/// Flags of `sentinel evaluate`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Calibration file written by `sentinel calibrate` (its STAC settings are used).
+    #[arg(long, value_name = "FILE")]
+    pub calibration: PathBuf,
+    /// Episode directories, or folders containing them (unlabelled episodes are skipped).
+    #[arg(required = true)]
+    pub episodes: Vec<PathBuf>,
+    /// Write the metrics as JSON to FILE ("-": stdout, instead of the table).
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write one plot per detector into DIR: cumulative scores of successful and failed
+    /// episodes over time against the threshold.
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
+    /// Plot file format.
+    #[arg(long, value_enum, default_value_t = PlotFormat::Svg)]
+    pub plot_format: PlotFormat,
+    /// Exit with an error if any episode could not be processed.
+    #[arg(long)]
+    pub strict: bool,
+}
+
+/// One detector's evaluation.
+pub struct DetectorResult {
+    pub detector: Detector,
+    pub threshold: f64,
+    pub metrics: DetectionMetrics,
+    /// Per scored episode (same order): seconds to the first alarm.
+    pub first_alarm_s: Vec<Option<f64>>,
+}
+
+pub fn run(args: Args) -> Result<ExitCode> {
+    let calibration = CalibrationFile::load(&args.calibration)?;
+    let setup = Setup::from_calibration(&calibration);
+    let (paths, mut failures) = batch::discover(&args.episodes);
+    let (scored, load_failures, skipped) = batch::score_all(&paths, &setup, "evaluate", |meta| match meta.success {
+        Some(_) => Ok(()),
+        None => Err("unlabelled".into()),
+    });
+    failures.extend(load_failures);
+    batch::report_failures(&failures, scored.len() + skipped.len());
+    if scored.is_empty() {
+        bail!(
+            "no labelled episode could be scored ({} found, {} unlabelled, {} with errors)",
+            paths.len(),
+            skipped.len(),
+            failures.len()
+        );
+    }
+    if let Some(other) = scored.iter().find(|s| !calibration.task.split('+').any(|t| t == s.meta.task)) {
+        eprintln!(
+            "warning: {} is recorded for task {:?}, the calibration is for {:?}",
+            other.path.display(),
+            other.meta.task,
+            calibration.task
+        );
+    }
+
+    let results = evaluate(&calibration, &scored);
+    let alarm_set: Vec<&str> = calibration.stac.alarm.iter().map(String::as_str).collect();
+
+    let json_out = to_json(&args, &calibration, &scored, &results, &failures, skipped.len());
+    match args.json.as_deref() {
+        Some(p) if p.as_os_str() == "-" => println!("{}", serde_json::to_string_pretty(&json_out)?),
+        other => {
+            if let Some(p) = other {
+                std::fs::write(p, serde_json::to_string_pretty(&json_out)? + "\n")
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            let (succ, fail) = (
+                scored.iter().filter(|s| s.meta.success == Some(true)).count(),
+                scored.iter().filter(|s| s.meta.success == Some(false)).count(),
+            );
+            println!(
+                "evaluated {} episodes ({succ} successful, {fail} failed; {} unlabelled skipped) against {}",
+                scored.len(),
+                skipped.len(),
+                args.calibration.display()
+            );
+            println!(
+                "calibration: task {}, {} rule, delta = {}, {} episodes; * = the task's alarm\n",
+                calibration.task, calibration.quantile, calibration.delta, calibration.episodes
+            );
+            let mut t = Table::new([
+                "detector",
+                "threshold",
+                "TP",
+                "FP",
+                "TN",
+                "FN",
+                "TPR",
+                "TNR",
+                "accuracy",
+                "bal_acc",
+                "det_time_s",
+            ]);
+            for r in &results {
+                let name = r.detector.to_string();
+                let mark = if alarm_set.contains(&name.as_str()) { " *" } else { "" };
+                let m = &r.metrics;
+                t.row(vec![
+                    format!("{name}{mark}"),
+                    num(Some(r.threshold)),
+                    m.tp.to_string(),
+                    m.fp.to_string(),
+                    m.tn.to_string(),
+                    m.fn_.to_string(),
+                    num(m.tpr),
+                    num(m.tnr),
+                    num(m.accuracy),
+                    num(m.balanced_accuracy),
+                    num(m.detection_time_s),
+                ]);
+            }
+            print!("{}", t.render());
+            if let Some(p) = other {
+                println!("\nwrote {}", p.display());
+            }
+        }
+    }
+
+    if let Some(dir) = &args.plots {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for r in &results {
+            match plots::cumulative_scores(dir, args.plot_format, r, &calibration, &scored) {
+                Ok(path) => eprintln!("plot: {}", path.display()),
+                Err(e) => eprintln!("warning: plot of {} not written: {e:#}", r.detector),
+            }
+        }
+    }
+    if args.strict && !failures.is_empty() {
+        bail!("{} input(s) could not be processed (--strict)", failures.len());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Every calibrated detector the scored episodes have, in detector order.
+fn evaluate(calibration: &CalibrationFile, scored: &[Scored]) -> Vec<DetectorResult> {
+    let mut detectors: Vec<(Detector, f64)> =
+        calibration.thresholds.iter().filter_map(|(name, &t)| Some((name.parse().ok()?, t))).collect();
+    detectors.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut out = Vec::new();
+    for (detector, threshold) in detectors {
+        let mut outcomes = Vec::new();
+        let mut first = Vec::new();
+        for s in scored {
+            let Some(success) = s.meta.success else { continue };
+            let Some(_) = s.scores.scores.get(&detector) else {
+                first.push(None);
+                continue;
+            };
+            let q = s.scores.first_alarm(&detector, |v| calibration.quantile.alarm(v, threshold));
+            let t = q.map(|q| s.meta.query_seconds(q));
+            first.push(t);
+            outcomes.push(EpisodeOutcome { success, first_alarm_s: t });
+        }
+        if outcomes.is_empty() {
+            continue;
+        }
+        out.push(DetectorResult {
+            detector,
+            threshold,
+            metrics: DetectionMetrics::from_outcomes(&outcomes),
+            first_alarm_s: first,
+        });
+    }
+    out
+}
+
+fn to_json(
+    args: &Args,
+    calibration: &CalibrationFile,
+    scored: &[Scored],
+    results: &[DetectorResult],
+    failures: &[batch::Failure],
+    skipped: usize,
+) -> Value {
+    let detectors: Map<String, Value> = results
+        .iter()
+        .map(|r| {
+            let mut v = serde_json::to_value(r.metrics).expect("metrics serialise");
+            v["threshold"] = json!(finite_or_string(r.threshold));
+            v["episodes"] = json!(r.metrics.episodes());
+            (r.detector.to_string(), v)
+        })
+        .collect();
+    let per_episode: Vec<Value> = scored
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let alarms: BTreeMap<String, Option<f64>> =
+                results.iter().map(|r| (r.detector.to_string(), r.first_alarm_s[i])).collect();
+            let terminal: BTreeMap<String, Option<f64>> =
+                results.iter().map(|r| (r.detector.to_string(), s.scores.terminal(&r.detector))).collect();
+            json!({"path": s.path, "success": s.meta.success, "queries": s.scores.queries,
+                   "first_alarm_s": alarms, "terminal_scores": terminal})
+        })
+        .collect();
+    json!({
+        "episodes": scored.len(),
+        "calibration": args.calibration,
+        "task": calibration.task,
+        "quantile": calibration.quantile,
+        "delta": calibration.delta,
+        "alarm": calibration.stac.alarm,
+        "detectors": detectors,
+        "per_episode": per_episode,
+        "skipped_unlabelled": skipped,
+        "failed": failures,
+    })
+}
+
+/// JSON has no infinity: an infinite threshold is written as the string "inf".
+fn finite_or_string(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { json!(if v > 0.0 { "inf" } else { "-inf" }) }
+}
