@@ -1,0 +1,328 @@
+//! The connection to a running `sentineld`: its ports, the control round trip, and waits that
+//! always end (answer, timeout, or the daemon found dead).
+
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
+use sentinel_core::wire::{
+    CheckHeader, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION, ServiceNames, Verdict,
+    control_flags, op,
+};
+
+use crate::ClientError;
+
+/// The iceoryx2 service flavour of the client: thread-safe ports, so every type is `Send + Sync`.
+pub(crate) type Ipc = ipc_threadsafe::Service;
+pub(crate) type CheckClient = Client<Ipc, [f32], CheckHeader, Verdict, ()>;
+type ControlClient = Client<Ipc, ControlRequest, (), ControlResponse, ()>;
+type FramePublisher = Publisher<Ipc, [u8], FrameHeader>;
+
+/// How long one blocking wait sleeps before re-checking the response and the daemon's life.
+const WAIT_SLICE: Duration = Duration::from_millis(20);
+/// How often a long wait checks that the daemon's node is still alive.
+const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
+
+/// Settings of a connection.
+#[derive(Debug, Clone)]
+pub struct ConnectOptions {
+    /// The daemon's service-name prefix (`service.prefix` in `sentineld.toml`).
+    pub prefix: String,
+    /// Longest wait for any answer of the daemon, and for the daemon to appear at connect.
+    pub timeout: Duration,
+    /// Floats the check request buffer holds before it has to grow (it grows by powers of two).
+    pub initial_payload_len: usize,
+}
+
+impl Default for ConnectOptions {
+    fn default() -> Self {
+        Self { prefix: "sentinel".into(), timeout: Duration::from_secs(2), initial_payload_len: 16 * 1024 }
+    }
+}
+
+impl ConnectOptions {
+    /// Options for `prefix` with the default timeout.
+    pub fn with_prefix(prefix: impl Into<String>) -> Self {
+        Self { prefix: prefix.into(), ..Self::default() }
+    }
+}
+
+/// The daemon's configured maxima, from its HELLO answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DaemonLimits {
+    /// Largest B.
+    pub max_batch: u32,
+    /// Largest |A|.
+    pub max_action_dim: u32,
+    /// Largest h.
+    pub max_horizon: u32,
+    /// Largest number of scalars.
+    pub max_scalars: u32,
+}
+
+/// Everything one connection owns. Shared by the [`crate::Monitor`] and its episodes.
+pub(crate) struct Connection {
+    pub(crate) options: ConnectOptions,
+    pub(crate) names: ServiceNames,
+    node: Node<Ipc>,
+    control: ControlClient,
+    pub(crate) check: CheckClient,
+    frames_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
+    pub(crate) frames: Mutex<Option<FramePublisher>>,
+    daemon_wake: Notifier<Ipc>,
+    // Kept so the wake-up service lives as long as the connection.
+    _wake_service: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    wake: Listener<Ipc>,
+    pub(crate) daemon_node_id: u128,
+    pub(crate) daemon_pid: u32,
+    pub(crate) limits: DaemonLimits,
+}
+
+fn service_name(name: &str) -> Result<ServiceName, ClientError> {
+    ServiceName::new(name).map_err(|e| ClientError::InvalidInput(format!("service name {name:?}: {e:?}")))
+}
+
+impl Connection {
+    /// Opens the daemon's services (waiting up to the timeout for them to appear) and says HELLO.
+    pub(crate) fn open(options: ConnectOptions) -> Result<Connection, ClientError> {
+        let names = ServiceNames::new(&options.prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
+        let deadline = Instant::now() + options.timeout;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("sentinel-client").map_err(ClientError::ipc("node name"))?)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(ClientError::ipc("node creation"))?;
+
+        let control_service = loop {
+            let opened = node
+                .service_builder(&service_name(&names.control())?)
+                .request_response::<ControlRequest, ControlResponse>()
+                .open();
+            match opened {
+                Ok(s) if s.dynamic_config().number_of_servers() > 0 => break s,
+                Ok(_) | Err(RequestResponseOpenError::DoesNotExist) | Err(RequestResponseOpenError::HangsInCreation) => {
+                    if Instant::now() >= deadline {
+                        return Err(ClientError::Unavailable(format!(
+                            "no sentineld serves prefix {:?} (waited {:?})",
+                            names.prefix(),
+                            options.timeout
+                        )));
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                Err(RequestResponseOpenError::IncompatibleRequestOrResponseType) => {
+                    return Err(ClientError::ProtocolMismatch(format!(
+                        "{} has other message types than sentinel.v{PROTOCOL_VERSION}",
+                        names.control()
+                    )));
+                }
+                Err(e) => return Err(ClientError::ipc("opening the control service")(e)),
+            }
+        };
+        let control = control_service.client_builder().create().map_err(ClientError::ipc("control client"))?;
+
+        let check_service = node
+            .service_builder(&service_name(&names.check())?)
+            .request_response::<[f32], Verdict>()
+            .request_user_header::<CheckHeader>()
+            .open()
+            .map_err(|e| match e {
+                RequestResponseOpenError::IncompatibleRequestOrResponseType => {
+                    ClientError::ProtocolMismatch(format!("{} has other message types", names.check()))
+                }
+                e => ClientError::Unavailable(format!("opening {}: {e:?}", names.check())),
+            })?;
+        let check = check_service
+            .client_builder()
+            .initial_max_slice_len(options.initial_payload_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ClientError::ipc("check client"))?;
+
+        let frames_service = node
+            .service_builder(&service_name(&names.frames())?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .open()
+            .map_err(|e| ClientError::Unavailable(format!("opening {}: {e:?}", names.frames())))?;
+
+        let daemon_wake = node
+            .service_builder(&service_name(&names.daemon_wake())?)
+            .event()
+            .open()
+            .map_err(|e| ClientError::Unavailable(format!("opening {}: {e:?}", names.daemon_wake())))?
+            .notifier_builder()
+            .create()
+            .map_err(ClientError::ipc("daemon notifier"))?;
+
+        let node_id = node.id().value();
+        let wake_service = node
+            .service_builder(&service_name(&names.client_wake(node_id))?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(1)
+            .max_nodes(3)
+            .create()
+            .map_err(ClientError::ipc("creating the wake-up service"))?;
+        let wake = wake_service.listener_builder().create().map_err(ClientError::ipc("wake-up listener"))?;
+
+        let mut conn = Connection {
+            options,
+            names,
+            node,
+            control,
+            check,
+            frames_service,
+            frames: Mutex::new(None),
+            daemon_wake,
+            _wake_service: wake_service,
+            wake,
+            daemon_node_id: 0,
+            daemon_pid: 0,
+            limits: DaemonLimits { max_batch: 0, max_action_dim: 0, max_horizon: 0, max_scalars: 0 },
+        };
+        let mut hello = conn.request(op::HELLO);
+        hello.flags = control_flags::WANTS_WAKE;
+        let answer = conn.control_round_trip(&hello)?;
+        conn.daemon_node_id = answer.daemon_node_id();
+        conn.daemon_pid = answer.daemon_pid;
+        conn.limits = DaemonLimits {
+            max_batch: answer.max_batch,
+            max_action_dim: answer.max_action_dim,
+            max_horizon: answer.max_horizon,
+            max_scalars: answer.max_scalars,
+        };
+        Ok(conn)
+    }
+
+    /// A control request of `op` carrying this client's identity.
+    pub(crate) fn request(&self, op: u32) -> ControlRequest {
+        let mut r = ControlRequest { op, pid: std::process::id(), ..ControlRequest::default() };
+        r.set_node_id(self.node.id().value());
+        r
+    }
+
+    /// Sends a control request and waits for its answer; a wire error becomes a typed error.
+    pub(crate) fn control_round_trip(&self, request: &ControlRequest) -> Result<ControlResponse, ClientError> {
+        let pending = self.control.send_copy(*request).map_err(ClientError::ipc("sending a control request"))?;
+        self.wake_daemon();
+        let answer = self.wait(&pending, "control request")?;
+        if answer.error != 0 {
+            return Err(ClientError::from_wire(answer.error, &answer.message));
+        }
+        if answer.protocol_version != PROTOCOL_VERSION {
+            return Err(ClientError::ProtocolMismatch(format!(
+                "sentineld speaks protocol {}, this client {PROTOCOL_VERSION}",
+                answer.protocol_version
+            )));
+        }
+        Ok(answer)
+    }
+
+    /// Wakes the daemon after a send.
+    pub(crate) fn wake_daemon(&self) {
+        // A failed notification only costs latency: the daemon also polls on its tick.
+        let _ = self.daemon_wake.notify();
+    }
+
+    /// Waits for the answer to `pending`: until it arrives, the timeout passes, or the daemon
+    /// is found dead. Never blocks longer than the timeout.
+    pub(crate) fn wait<P, H, R>(&self, pending: &PendingResponse<Ipc, P, H, R, ()>, what: &str) -> Result<R, ClientError>
+    where
+        P: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend + ?Sized,
+        H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
+        R: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy,
+    {
+        let start = Instant::now();
+        let deadline = start + self.options.timeout;
+        let mut next_liveness = start + LIVENESS_PERIOD;
+        loop {
+            if let Some(response) = pending.receive().map_err(ClientError::ipc("receiving a response"))? {
+                return Ok(*response.payload());
+            }
+            if !pending.is_connected() {
+                // The server let go of the request: either the answer is in (read it once more)
+                // or the daemon dropped it (it died or restarted).
+                if let Some(response) = pending.receive().map_err(ClientError::ipc("receiving a response"))? {
+                    return Ok(*response.payload());
+                }
+                return Err(ClientError::Unavailable(format!("sentineld dropped the {what} without answering")));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(ClientError::Unavailable(format!(
+                    "no answer to the {what} within {:?}",
+                    self.options.timeout
+                )));
+            }
+            if now >= next_liveness {
+                self.ensure_daemon_alive()?;
+                next_liveness = now + LIVENESS_PERIOD;
+            }
+            let slice = (deadline - now).min(WAIT_SLICE);
+            self.wake.timed_wait(|_| {}, slice).map_err(ClientError::ipc("waiting for a wake-up"))?;
+        }
+    }
+
+    /// `Unavailable` when the daemon's node is dead or gone (its stale resources are removed).
+    pub(crate) fn ensure_daemon_alive(&self) -> Result<(), ClientError> {
+        if self.daemon_node_id == 0 {
+            return Ok(());
+        }
+        let mut state = None;
+        let listed = Node::<Ipc>::list(self.node.config(), |s| {
+            if s.node_id().value() == self.daemon_node_id {
+                state = Some(s);
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        if listed.is_err() {
+            return Ok(()); // cannot tell; the timeout still bounds the wait
+        }
+        match state {
+            Some(NodeState::Alive(_)) | Some(NodeState::Inaccessible(_)) | Some(NodeState::Undefined(_)) => Ok(()),
+            Some(NodeState::Dead(view)) => {
+                let _ = view.try_remove_stale_resources();
+                Err(ClientError::Unavailable(format!("sentineld (pid {}) died", self.daemon_pid)))
+            }
+            None => Err(ClientError::Unavailable(format!("sentineld (pid {}) is gone", self.daemon_pid))),
+        }
+    }
+
+    /// The frames publisher, created at the first frame with room for frames of `len` bytes.
+    pub(crate) fn with_frames<T>(
+        &self,
+        len: usize,
+        f: impl FnOnce(&FramePublisher) -> Result<T, ClientError>,
+    ) -> Result<T, ClientError> {
+        let mut guard = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        if guard.is_none() {
+            let publisher = self
+                .frames_service
+                .publisher_builder()
+                .initial_max_slice_len(len.max(1))
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .max_loaned_samples(1)
+                .create()
+                .map_err(ClientError::ipc("frames publisher"))?;
+            *guard = Some(publisher);
+        }
+        f(guard.as_ref().expect("just created"))
+    }
+
+    /// Tells the daemon this client leaves (best effort; waits at most the timeout).
+    pub(crate) fn say_bye(&self) {
+        if let Ok(pending) = self.control.send_copy(self.request(op::BYE)) {
+            self.wake_daemon();
+            let _ = self.wait(&pending, "bye");
+        }
+    }
+}

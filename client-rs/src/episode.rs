@@ -1,0 +1,328 @@
+//! Episodes: begin, per-query checks written straight into shared memory, frames, end.
+
+use std::sync::Arc;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use iceoryx2::request_mut::RequestMut;
+use sentinel_core::wire::{
+    CheckHeader, CheckLayout, DESCRIPTION_LEN, FrameHeader, PROTOCOL_VERSION, SCALAR_NAMES_LEN, TASK_NAME_LEN,
+    Verdict, check_flags, control_flags, encode_text, op, success_label,
+};
+
+use crate::ClientError;
+use crate::connection::{Connection, Ipc};
+
+/// What an episode is: the task and the shape of every query's batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSpec {
+    /// Task name; selects the daemon's task settings and calibration (e.g. `"pusht"`).
+    pub task: String,
+    /// Free-text task description for the VLM monitor.
+    pub description: String,
+    /// Time limit in seconds for the VLM monitor, if any.
+    pub time_limit_s: Option<f64>,
+    /// Control rate in Hz, if known (recorded).
+    pub rate_hz: Option<f64>,
+    /// Chunk horizon h.
+    pub horizon: usize,
+    /// Executed steps per chunk k.
+    pub exec_horizon: usize,
+    /// Samples per query B.
+    pub batch: usize,
+    /// Action dim |A|.
+    pub action_dim: usize,
+    /// Names of the per-query scalars sent with every check (may be empty).
+    pub scalars: Vec<String>,
+}
+
+impl EpisodeSpec {
+    /// A spec with no description, limits or scalars.
+    pub fn new(task: &str, horizon: usize, exec_horizon: usize, batch: usize, action_dim: usize) -> Self {
+        Self {
+            task: task.into(),
+            description: String::new(),
+            time_limit_s: None,
+            rate_hz: None,
+            horizon,
+            exec_horizon,
+            batch,
+            action_dim,
+            scalars: Vec::new(),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ClientError> {
+        let bad = |m: String| Err(ClientError::InvalidInput(m));
+        if self.task.is_empty() || self.task.len() > TASK_NAME_LEN {
+            return bad(format!("task name must be 1..={TASK_NAME_LEN} bytes, got {}", self.task.len()));
+        }
+        if self.description.len() > DESCRIPTION_LEN {
+            return bad(format!("description is {} bytes, at most {DESCRIPTION_LEN}", self.description.len()));
+        }
+        let names = self.scalars.join(",");
+        if names.len() > SCALAR_NAMES_LEN || self.scalars.iter().any(|s| s.is_empty() || s.contains(',')) {
+            return bad(format!("scalar names must be non-empty, without commas, {SCALAR_NAMES_LEN} bytes in all"));
+        }
+        let fits = |v: usize| u32::try_from(v).is_ok();
+        if ![self.horizon, self.exec_horizon, self.batch, self.action_dim, self.scalars.len()].into_iter().all(fits) {
+            return bad("dims must fit in 32 bits".into());
+        }
+        if self.batch == 0 || self.action_dim == 0 || self.exec_horizon == 0 || self.exec_horizon >= self.horizon {
+            return bad(format!(
+                "need B >= 1, |A| >= 1 and 0 < k < h; got B={}, |A|={}, h={}, k={}",
+                self.batch, self.action_dim, self.horizon, self.exec_horizon
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// An open episode. Checks go in query order; [`Episode::end`] (or dropping it) ends it.
+pub struct Episode {
+    conn: Arc<Connection>,
+    id: u64,
+    spec: EpisodeSpec,
+    next_query: u64,
+    uncalibrated: bool,
+    ended: bool,
+}
+
+/// A check request loaned from shared memory: fill the batch (and the executed chunk and
+/// scalars) in place, then hand it to [`Episode::check`]. Nothing is copied.
+pub struct CheckBuffer {
+    request: RequestMut<Ipc, [f32], CheckHeader, Verdict, ()>,
+    layout: CheckLayout,
+    episode_id: u64,
+}
+
+impl CheckBuffer {
+    /// The batch `[B, h, |A|]`, row-major, in shared memory (zero-filled at loan).
+    pub fn batch_mut(&mut self) -> &mut [f32] {
+        self.layout.batch_mut(self.request.payload_mut())
+    }
+
+    /// The executed chunk `[h, |A|]`, if loaned with one.
+    pub fn executed_mut(&mut self) -> Option<&mut [f32]> {
+        self.layout.executed_mut(self.request.payload_mut())
+    }
+
+    /// The scalars, in the order named at begin.
+    pub fn scalars_mut(&mut self) -> &mut [f32] {
+        self.layout.scalars_mut(self.request.payload_mut())
+    }
+
+    /// The whole payload (batch, executed chunk, scalars).
+    pub fn payload_mut(&mut self) -> &mut [f32] {
+        self.request.payload_mut()
+    }
+
+    /// Where each part lies in the payload.
+    pub fn layout(&self) -> CheckLayout {
+        self.layout
+    }
+}
+
+impl Episode {
+    pub(crate) fn begin(conn: Arc<Connection>, spec: EpisodeSpec) -> Result<Episode, ClientError> {
+        spec.validate()?;
+        let mut r = conn.request(op::BEGIN);
+        encode_text(&mut r.task, &spec.task);
+        encode_text(&mut r.description, &spec.description);
+        encode_text(&mut r.scalar_names, &spec.scalars.join(","));
+        r.time_limit_s = spec.time_limit_s.unwrap_or(0.0);
+        r.rate_hz = spec.rate_hz.unwrap_or(0.0);
+        r.horizon = spec.horizon as u32;
+        r.exec_horizon = spec.exec_horizon as u32;
+        r.batch = spec.batch as u32;
+        r.action_dim = spec.action_dim as u32;
+        r.scalar_count = spec.scalars.len() as u32;
+        let answer = conn.control_round_trip(&r)?;
+        Ok(Episode {
+            conn,
+            id: answer.episode_id,
+            spec,
+            next_query: 0,
+            uncalibrated: answer.flags & control_flags::UNCALIBRATED != 0,
+            ended: false,
+        })
+    }
+
+    /// The daemon's id of this episode.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    /// The spec it was begun with.
+    pub fn spec(&self) -> &EpisodeSpec {
+        &self.spec
+    }
+
+    /// The index the next check will carry.
+    pub fn next_query(&self) -> u64 {
+        self.next_query
+    }
+
+    /// Whether the daemon has no calibration for the task (scores, never alarms).
+    pub fn uncalibrated(&self) -> bool {
+        self.uncalibrated
+    }
+
+    fn layout(&self, executed: bool) -> CheckLayout {
+        let s = &self.spec;
+        CheckLayout::new(s.batch, s.horizon, s.action_dim, executed, s.scalars.len())
+    }
+
+    /// Loans the next check's request buffer from shared memory (with room for the executed
+    /// chunk if `executed`).
+    pub fn loan(&self, executed: bool) -> Result<CheckBuffer, ClientError> {
+        if self.ended {
+            return Err(ClientError::EpisodeEnded(self.id));
+        }
+        let layout = self.layout(executed);
+        let mut request = self.conn.check.loan_slice(layout.total()).map_err(ClientError::ipc("loaning a check buffer"))?;
+        let s = &self.spec;
+        *request.user_header_mut() = CheckHeader {
+            episode_id: self.id,
+            query_index: self.next_query,
+            protocol_version: PROTOCOL_VERSION,
+            batch: s.batch as u32,
+            horizon: s.horizon as u32,
+            action_dim: s.action_dim as u32,
+            flags: if executed { check_flags::HAS_EXECUTED } else { 0 },
+            scalar_count: s.scalars.len() as u32,
+        };
+        Ok(CheckBuffer { request, layout, episode_id: self.id })
+    }
+
+    /// Sends a filled buffer and waits for the verdict (at most the connection's timeout).
+    /// A verdict carrying an error code becomes [`ClientError::Rejected`].
+    pub fn check(&mut self, mut buffer: CheckBuffer) -> Result<Verdict, ClientError> {
+        if self.ended {
+            return Err(ClientError::EpisodeEnded(self.id));
+        }
+        if buffer.episode_id != self.id {
+            return Err(ClientError::InvalidInput(format!(
+                "buffer was loaned for episode {:#x}, not {:#x}",
+                buffer.episode_id, self.id
+            )));
+        }
+        buffer.request.user_header_mut().query_index = self.next_query;
+        let pending = buffer.request.send().map_err(ClientError::ipc("sending a check"))?;
+        self.conn.wake_daemon();
+        let verdict = self.conn.wait(&pending, "check")?;
+        if verdict.error != 0 {
+            return Err(ClientError::from_wire(verdict.error, &verdict.message));
+        }
+        self.next_query += 1;
+        Ok(verdict)
+    }
+
+    /// Convenience: copies `batch` (and `executed`, `scalars`) once into a loaned buffer and checks.
+    pub fn check_slice(
+        &mut self,
+        batch: &[f32],
+        executed: Option<&[f32]>,
+        scalars: &[f32],
+    ) -> Result<Verdict, ClientError> {
+        let layout = self.layout(executed.is_some());
+        if batch.len() != layout.batch_len {
+            return Err(ClientError::InvalidInput(format!(
+                "batch has {} floats, expected B x h x |A| = {} x {} x {} = {}",
+                batch.len(),
+                self.spec.batch,
+                self.spec.horizon,
+                self.spec.action_dim,
+                layout.batch_len
+            )));
+        }
+        if let Some(e) = executed
+            && e.len() != layout.executed_len
+        {
+            return Err(ClientError::InvalidInput(format!(
+                "executed chunk has {} floats, expected h x |A| = {}",
+                e.len(),
+                layout.executed_len
+            )));
+        }
+        if scalars.len() != layout.scalar_len {
+            return Err(ClientError::InvalidInput(format!(
+                "got {} scalars, the episode was begun with {}",
+                scalars.len(),
+                layout.scalar_len
+            )));
+        }
+        let mut buffer = self.loan(executed.is_some())?;
+        buffer.batch_mut().copy_from_slice(batch);
+        if let (Some(dst), Some(src)) = (buffer.executed_mut(), executed) {
+            dst.copy_from_slice(src);
+        }
+        buffer.scalars_mut().copy_from_slice(scalars);
+        self.check(buffer)
+    }
+
+    /// Publishes a camera frame `[height, width, channels]` u8 taken at control `step`
+    /// (the daemon keeps the newest one per episode for the VLM monitor). Does not wait.
+    pub fn frame(&self, step: u64, height: usize, width: usize, channels: usize, pixels: &[u8]) -> Result<(), ClientError> {
+        if self.ended {
+            return Err(ClientError::EpisodeEnded(self.id));
+        }
+        let len = height * width * channels;
+        if pixels.len() != len || len == 0 {
+            return Err(ClientError::InvalidInput(format!(
+                "frame has {} bytes, expected {height} x {width} x {channels} = {len} (> 0)",
+                pixels.len()
+            )));
+        }
+        let (Ok(h), Ok(w), Ok(c)) = (u32::try_from(height), u32::try_from(width), u32::try_from(channels)) else {
+            return Err(ClientError::InvalidInput("frame dims must fit in 32 bits".into()));
+        };
+        let timestamp_ns = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        self.conn.with_frames(len, |publisher| {
+            let mut sample = publisher.loan_slice_uninit(len).map_err(ClientError::ipc("loaning a frame"))?;
+            *sample.user_header_mut() = FrameHeader {
+                episode_id: self.id,
+                step,
+                timestamp_ns,
+                protocol_version: PROTOCOL_VERSION,
+                height: h,
+                width: w,
+                channels: c,
+            };
+            sample.write_from_slice(pixels).send().map_err(ClientError::ipc("sending a frame"))?;
+            Ok(())
+        })?;
+        self.conn.wake_daemon();
+        Ok(())
+    }
+
+    /// Ends the episode with its success label (`None`: unknown). Further calls fail with
+    /// [`ClientError::EpisodeEnded`].
+    pub fn end(&mut self, success: Option<bool>) -> Result<(), ClientError> {
+        if self.ended {
+            return Err(ClientError::EpisodeEnded(self.id));
+        }
+        self.ended = true;
+        let mut r = self.conn.request(op::END);
+        r.episode_id = self.id;
+        r.success = match success {
+            Some(true) => success_label::SUCCESS,
+            Some(false) => success_label::FAILURE,
+            None => success_label::UNKNOWN,
+        };
+        self.conn.control_round_trip(&r).map(|_| ())
+    }
+
+    /// Whether [`Episode::end`] was called.
+    pub fn is_ended(&self) -> bool {
+        self.ended
+    }
+}
+
+impl Drop for Episode {
+    fn drop(&mut self) {
+        if !self.ended {
+            // An episode dropped without end() is ended unlabelled; errors cannot surface here.
+            let _ = self.end(None);
+        }
+    }
+}

@@ -1,0 +1,107 @@
+//! Rust client of `sentineld`, the Sentinel failure-monitor daemon.
+//!
+//! ```no_run
+//! use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
+//! # fn main() -> Result<(), sentinel_client::ClientError> {
+//! let monitor = Monitor::connect(ConnectOptions::default())?;
+//! let mut episode = monitor.begin(EpisodeSpec::new("pusht", 16, 8, 256, 2))?;
+//! for _query in 0..10 {
+//!     let mut buffer = episode.loan(false)?;          // request buffer in shared memory
+//!     buffer.batch_mut().fill(0.5);                     // the policy writes its samples here
+//!     let verdict = episode.check(buffer)?;             // zero-copy to the daemon
+//!     if verdict.alarm() { break; }
+//! }
+//! episode.end(Some(true))?;
+//! # Ok(()) }
+//! ```
+//!
+//! Every wait is bounded by [`ConnectOptions::timeout`]; a dead or restarted daemon gives
+//! [`ClientError::Unavailable`] (connect again and begin a new episode). All types are
+//! `Send + Sync` (iceoryx2 `ipc_threadsafe` ports) and the node never installs signal
+//! handlers, so the client can live inside a Python extension.
+
+mod connection;
+mod episode;
+mod error;
+mod status;
+
+use std::sync::Arc;
+
+pub use connection::{ConnectOptions, DaemonLimits};
+pub use episode::{CheckBuffer, Episode, EpisodeSpec};
+pub use error::ClientError;
+pub use sentinel_core::wire::{self, Verdict};
+pub use status::{DaemonStatus, query_status};
+
+/// A connection to `sentineld`. Cheap to share: episodes hold a reference to it.
+#[derive(Clone)]
+pub struct Monitor {
+    conn: Arc<connection::Connection>,
+}
+
+impl Monitor {
+    /// Connects to the daemon serving `options.prefix`, waiting up to `options.timeout` for it.
+    pub fn connect(options: ConnectOptions) -> Result<Monitor, ClientError> {
+        Ok(Monitor { conn: Arc::new(connection::Connection::open(options)?) })
+    }
+
+    /// A fresh connection with the same options (after [`ClientError::Unavailable`]).
+    pub fn reconnect(&self) -> Result<Monitor, ClientError> {
+        Monitor::connect(self.conn.options.clone())
+    }
+
+    /// Begins an episode.
+    pub fn begin(&self, spec: EpisodeSpec) -> Result<Episode, ClientError> {
+        Episode::begin(self.conn.clone(), spec)
+    }
+
+    /// The daemon's configured maxima.
+    pub fn limits(&self) -> DaemonLimits {
+        self.conn.limits
+    }
+
+    /// The daemon's process id.
+    pub fn daemon_pid(&self) -> u32 {
+        self.conn.daemon_pid
+    }
+
+    /// The options this monitor was connected with.
+    pub fn options(&self) -> &ConnectOptions {
+        &self.conn.options
+    }
+
+    /// `Err(Unavailable)` if the daemon's node is dead or gone.
+    pub fn ensure_alive(&self) -> Result<(), ClientError> {
+        self.conn.ensure_daemon_alive()
+    }
+}
+
+impl Drop for connection::Connection {
+    fn drop(&mut self) {
+        self.say_bye();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn send_sync<T: Send + Sync>() {}
+
+    #[test]
+    fn client_types_are_send_and_sync() {
+        send_sync::<Monitor>();
+        send_sync::<Episode>();
+        send_sync::<ClientError>();
+    }
+
+    #[test]
+    fn connect_without_a_daemon_is_unavailable_within_the_timeout() {
+        let prefix = format!("sentinel-test-nodaemon-{}", std::process::id());
+        let options = ConnectOptions { timeout: std::time::Duration::from_millis(200), ..ConnectOptions::with_prefix(prefix) };
+        let start = std::time::Instant::now();
+        let err = Monitor::connect(options).err().expect("no daemon runs");
+        assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
+        assert!(start.elapsed() < std::time::Duration::from_secs(2));
+    }
+}

@@ -1,0 +1,294 @@
+//! `sentineld.toml`: serde data with an embedded default, validated once at start-up.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sentinel_core::wire::{MAX_SCALARS, ServiceNames};
+
+/// The default configuration, also shipped as `config/sentineld.toml`.
+pub const DEFAULT_CONFIG: &str = include_str!("../../config/sentineld.toml");
+
+/// Why a configuration was refused. Messages name the offending key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Not TOML, unknown key, or a value of the wrong type (toml names the key).
+    #[error("{origin}: {source}")]
+    Parse {
+        /// The file, or "built-in default".
+        origin: String,
+        /// The cause.
+        source: Box<toml::de::Error>,
+    },
+    /// A value outside its range.
+    #[error("{origin}: `{key}` {reason}")]
+    Invalid {
+        /// The file, or "built-in default".
+        origin: String,
+        /// The dotted key.
+        key: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// How the daemon waits for requests.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WakeMode {
+    /// WaitSet, woken by client notifications.
+    Event,
+    /// Spin over the ports.
+    BusyPoll,
+}
+
+/// `[service]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// Service-name prefix.
+    pub prefix: String,
+    /// Wake-up mode.
+    pub wake: WakeMode,
+    /// Most clients.
+    pub max_clients: usize,
+    /// Most open episodes.
+    pub max_episodes: usize,
+    /// Housekeeping tick, ms.
+    pub tick_ms: u64,
+    /// Liveness watcher period, ms.
+    pub liveness_ms: u64,
+    /// Idle timeout of an episode, s (0: never).
+    pub idle_timeout_s: f64,
+    /// Previous requests held zero-copy per client.
+    pub held_requests_per_client: usize,
+}
+
+/// `[limits]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// Largest B.
+    pub max_batch: usize,
+    /// Largest h.
+    pub max_horizon: usize,
+    /// Largest |A|.
+    pub max_action_dim: usize,
+    /// Largest S.
+    pub max_scalars: usize,
+    /// Largest frame in bytes.
+    pub max_frame_bytes: usize,
+    /// Compute times kept for the percentiles.
+    pub compute_history: usize,
+}
+
+/// `[tasks]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TasksConfig {
+    /// Task settings folder ("" none).
+    pub dir: PathBuf,
+    /// Calibration folder ("" none).
+    pub calibration_dir: PathBuf,
+    /// Seconds between calibration folder scans.
+    pub reload_poll_s: f64,
+}
+
+/// `[recording]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingConfig {
+    /// Recording folder ("" none).
+    pub dir: PathBuf,
+    /// Tasks recorded (`"*"`: all).
+    pub tasks: Vec<String>,
+    /// Record frames too.
+    pub frames: bool,
+    /// Writer queue length.
+    pub queue: usize,
+}
+
+/// `[log]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogConfig {
+    /// tracing env filter.
+    pub filter: String,
+}
+
+/// The whole configuration. Every section may be left out of a user file; missing keys of a
+/// section take the built-in default.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonConfig {
+    /// `[service]`.
+    pub service: ServiceConfig,
+    /// `[limits]`.
+    pub limits: LimitsConfig,
+    /// `[tasks]`.
+    pub tasks: TasksConfig,
+    /// `[recording]`.
+    pub recording: RecordingConfig,
+    /// `[log]`.
+    pub log: LogConfig,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    service: ServiceConfig,
+    limits: LimitsConfig,
+    tasks: TasksConfig,
+    recording: RecordingConfig,
+    log: LogConfig,
+}
+
+impl DaemonConfig {
+    /// The built-in default.
+    pub fn builtin() -> DaemonConfig {
+        Self::parse(DEFAULT_CONFIG, "built-in default").expect("the embedded default configuration is valid")
+    }
+
+    /// Reads and validates a file; keys it leaves out keep their default.
+    pub fn load(path: &Path) -> Result<DaemonConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses TOML text layered over the default, then validates it.
+    pub fn parse(text: &str, origin: &str) -> Result<DaemonConfig, ConfigError> {
+        let parse_err = |source| ConfigError::Parse { origin: origin.to_owned(), source: Box::new(source) };
+        let mut merged: toml::Table = DEFAULT_CONFIG.parse().map_err(parse_err)?;
+        let user: toml::Table = text.parse().map_err(parse_err)?;
+        for (section, value) in user {
+            match (merged.get_mut(&section), value) {
+                (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over),
+                // Unknown sections and non-table values go through so serde names them.
+                (_, value) => {
+                    merged.insert(section, value);
+                }
+            }
+        }
+        let raw: RawConfig = toml::Value::Table(merged).try_into().map_err(parse_err)?;
+        let config = DaemonConfig {
+            service: raw.service,
+            limits: raw.limits,
+            tasks: raw.tasks,
+            recording: raw.recording,
+            log: raw.log,
+        };
+        config.validate(origin)?;
+        Ok(config)
+    }
+
+    fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let invalid = |key: &'static str, reason: String| Err(ConfigError::Invalid { origin: origin.to_owned(), key, reason });
+        let s = &self.service;
+        if let Err(e) = ServiceNames::new(&s.prefix) {
+            return invalid("service.prefix", e.to_string());
+        }
+        if !(1..=4096).contains(&s.max_clients) {
+            return invalid("service.max_clients", format!("must be 1..=4096, got {}", s.max_clients));
+        }
+        if !(1..=65536).contains(&s.max_episodes) {
+            return invalid("service.max_episodes", format!("must be 1..=65536, got {}", s.max_episodes));
+        }
+        if !(1..=10_000).contains(&s.tick_ms) {
+            return invalid("service.tick_ms", format!("must be 1..=10000, got {}", s.tick_ms));
+        }
+        if !(10..=60_000).contains(&s.liveness_ms) {
+            return invalid("service.liveness_ms", format!("must be 10..=60000, got {}", s.liveness_ms));
+        }
+        if !(s.idle_timeout_s.is_finite() && s.idle_timeout_s >= 0.0) {
+            return invalid("service.idle_timeout_s", format!("must be finite and >= 0, got {}", s.idle_timeout_s));
+        }
+        if s.held_requests_per_client > 256 {
+            return invalid("service.held_requests_per_client", format!("must be 0..=256, got {}", s.held_requests_per_client));
+        }
+        let l = &self.limits;
+        for (key, value, max) in [
+            ("limits.max_batch", l.max_batch, 1 << 16),
+            ("limits.max_horizon", l.max_horizon, 1 << 16),
+            ("limits.max_action_dim", l.max_action_dim, 1 << 16),
+            ("limits.compute_history", l.compute_history, 1 << 24),
+            ("limits.max_frame_bytes", l.max_frame_bytes, 1 << 30),
+        ] {
+            if !(1..=max).contains(&value) {
+                return invalid(key, format!("must be 1..={max}, got {value}"));
+            }
+        }
+        if l.max_horizon < 2 {
+            return invalid("limits.max_horizon", "must be at least 2 (k < h)".into());
+        }
+        if l.max_scalars > MAX_SCALARS {
+            return invalid("limits.max_scalars", format!("must be 0..={MAX_SCALARS}, got {}", l.max_scalars));
+        }
+        if !(self.tasks.reload_poll_s.is_finite() && self.tasks.reload_poll_s > 0.0) {
+            return invalid("tasks.reload_poll_s", format!("must be finite and > 0, got {}", self.tasks.reload_poll_s));
+        }
+        if self.recording.queue == 0 {
+            return invalid("recording.queue", "must be at least 1".into());
+        }
+        if self.recording.tasks.iter().any(|t| t.is_empty()) {
+            return invalid("recording.tasks", "holds an empty task name".into());
+        }
+        if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.filter) {
+            return invalid("log.filter", format!("is not a tracing filter: {e}"));
+        }
+        Ok(())
+    }
+
+    /// Whether episodes of `task` are recorded.
+    pub fn records(&self, task: &str) -> bool {
+        !self.recording.dir.as_os_str().is_empty() && self.recording.tasks.iter().any(|t| t == "*" || t == task)
+    }
+}
+
+/// An empty path means "none".
+pub fn optional_dir(path: &Path) -> Option<&Path> {
+    (!path.as_os_str().is_empty()).then_some(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtin_default_parses_and_documents_every_key() {
+        let c = DaemonConfig::builtin();
+        assert_eq!(c.service.prefix, "sentinel");
+        assert_eq!(c.service.wake, WakeMode::Event);
+        assert_eq!(c.limits.max_scalars, MAX_SCALARS);
+        assert!(!c.records("pusht"), "no recording folder by default");
+    }
+
+    #[test]
+    fn user_file_overrides_single_keys() {
+        let c = DaemonConfig::parse("[service]\nprefix = \"t/1\"\n[recording]\ndir = \"/tmp/r\"\ntasks = [\"pusht\"]", "test").unwrap();
+        assert_eq!(c.service.prefix, "t/1");
+        assert_eq!(c.service.max_clients, 128, "other keys keep the default");
+        assert!(c.records("pusht") && !c.records("close_box"));
+    }
+
+    #[test]
+    fn bad_keys_are_named() {
+        let e = DaemonConfig::parse("[service]\nmax_clientz = 3", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("max_clientz"), "{e}");
+        let e = DaemonConfig::parse("[servic]\nprefix = \"x\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("servic"), "{e}");
+        let e = DaemonConfig::parse("[limits]\nmax_batch = 0", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("limits.max_batch") && e.contains("f.toml"), "{e}");
+        let e = DaemonConfig::parse("[limits]\nmax_batch = \"big\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("max_batch"), "{e}");
+        let e = DaemonConfig::parse("[service]\nwake = \"sometimes\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("sometimes") || e.contains("wake"), "{e}");
+        let e = DaemonConfig::parse("[service]\nprefix = \"a b\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("service.prefix"), "{e}");
+    }
+}
