@@ -12,8 +12,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use sentinel_core::wire::{
-    CheckHeader, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION, ServiceNames, Verdict,
-    control_flags, op,
+    CheckHeader, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION, ServiceNames, Verdict, control_flags,
+    op,
 };
 
 use crate::ClientError;
@@ -69,7 +69,7 @@ pub struct DaemonLimits {
 /// Everything one connection owns. Shared by the [`crate::Monitor`] and its episodes.
 pub(crate) struct Connection {
     pub(crate) options: ConnectOptions,
-    pub(crate) names: ServiceNames,
+    names: ServiceNames,
     node: Node<Ipc>,
     control: ControlClient,
     pub(crate) check: CheckClient,
@@ -106,7 +106,9 @@ impl Connection {
                 .open();
             match opened {
                 Ok(s) if s.dynamic_config().number_of_servers() > 0 => break s,
-                Ok(_) | Err(RequestResponseOpenError::DoesNotExist) | Err(RequestResponseOpenError::HangsInCreation) => {
+                Ok(_)
+                | Err(RequestResponseOpenError::DoesNotExist)
+                | Err(RequestResponseOpenError::HangsInCreation) => {
                     if Instant::now() >= deadline {
                         return Err(ClientError::Unavailable(format!(
                             "no sentineld serves prefix {:?} (waited {:?})",
@@ -201,6 +203,11 @@ impl Connection {
         Ok(conn)
     }
 
+    /// The service names of this connection.
+    pub(crate) fn names(&self) -> &ServiceNames {
+        &self.names
+    }
+
     /// A control request of `op` carrying this client's identity.
     pub(crate) fn request(&self, op: u32) -> ControlRequest {
         let mut r = ControlRequest { op, pid: std::process::id(), ..ControlRequest::default() };
@@ -233,9 +240,13 @@ impl Connection {
 
     /// Waits for the answer to `pending`: until it arrives, the timeout passes, or the daemon
     /// is found dead. Never blocks longer than the timeout.
-    pub(crate) fn wait<P, H, R>(&self, pending: &PendingResponse<Ipc, P, H, R, ()>, what: &str) -> Result<R, ClientError>
+    pub(crate) fn wait<P, H, R>(
+        &self,
+        pending: &PendingResponse<Ipc, P, H, R, ()>,
+        what: &str,
+    ) -> Result<R, ClientError>
     where
-        P: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend + ?Sized,
+        P: core::fmt::Debug + iceoryx2::prelude::IceoryxSend + ?Sized,
         H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
         R: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy,
     {

@@ -5,8 +5,8 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use iceoryx2::request_mut::RequestMut;
 use sentinel_core::wire::{
-    CheckHeader, CheckLayout, DESCRIPTION_LEN, FrameHeader, PROTOCOL_VERSION, SCALAR_NAMES_LEN, TASK_NAME_LEN,
-    Verdict, check_flags, control_flags, encode_text, op, success_label,
+    CheckHeader, CheckLayout, DESCRIPTION_LEN, FrameHeader, PROTOCOL_VERSION, SCALAR_NAMES_LEN, TASK_NAME_LEN, Verdict,
+    check_flags, control_flags, encode_text, op, success_label,
 };
 
 use crate::ClientError;
@@ -179,7 +179,8 @@ impl Episode {
             return Err(ClientError::EpisodeEnded(self.id));
         }
         let layout = self.layout(executed);
-        let mut request = self.conn.check.loan_slice(layout.total()).map_err(ClientError::ipc("loaning a check buffer"))?;
+        let mut request =
+            self.conn.check.loan_slice(layout.total()).map_err(ClientError::ipc("loaning a check buffer"))?;
         let s = &self.spec;
         *request.user_header_mut() = CheckHeader {
             episode_id: self.id,
@@ -262,7 +263,14 @@ impl Episode {
 
     /// Publishes a camera frame `[height, width, channels]` u8 taken at control `step`
     /// (the daemon keeps the newest one per episode for the VLM monitor). Does not wait.
-    pub fn frame(&self, step: u64, height: usize, width: usize, channels: usize, pixels: &[u8]) -> Result<(), ClientError> {
+    pub fn frame(
+        &self,
+        step: u64,
+        height: usize,
+        width: usize,
+        channels: usize,
+        pixels: &[u8],
+    ) -> Result<(), ClientError> {
         if self.ended {
             return Err(ClientError::EpisodeEnded(self.id));
         }

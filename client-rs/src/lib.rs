@@ -98,7 +98,8 @@ mod tests {
     #[test]
     fn connect_without_a_daemon_is_unavailable_within_the_timeout() {
         let prefix = format!("sentinel-test-nodaemon-{}", std::process::id());
-        let options = ConnectOptions { timeout: std::time::Duration::from_millis(200), ..ConnectOptions::with_prefix(prefix) };
+        let options =
+            ConnectOptions { timeout: std::time::Duration::from_millis(200), ..ConnectOptions::with_prefix(prefix) };
         let start = std::time::Instant::now();
         let err = Monitor::connect(options).err().expect("no daemon runs");
         assert!(matches!(err, ClientError::Unavailable(_)), "{err}");

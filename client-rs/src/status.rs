@@ -81,7 +81,10 @@ pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, Cli
                 return Err(ClientError::from_wire(answer.error, &answer.message));
             }
             if answer.protocol_version != PROTOCOL_VERSION {
-                return Err(ClientError::ProtocolMismatch(format!("sentineld speaks protocol {}", answer.protocol_version)));
+                return Err(ClientError::ProtocolMismatch(format!(
+                    "sentineld speaks protocol {}",
+                    answer.protocol_version
+                )));
             }
             return Ok(DaemonStatus::from(&answer));
         }

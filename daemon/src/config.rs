@@ -2,8 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
 use sentinel_core::wire::{MAX_SCALARS, ServiceNames};
+use serde::Deserialize;
 
 /// The default configuration, also shipped as `config/sentineld.toml`.
 pub const DEFAULT_CONFIG: &str = include_str!("../../config/sentineld.toml");
@@ -188,7 +188,8 @@ impl DaemonConfig {
     }
 
     fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let invalid = |key: &'static str, reason: String| Err(ConfigError::Invalid { origin: origin.to_owned(), key, reason });
+        let invalid =
+            |key: &'static str, reason: String| Err(ConfigError::Invalid { origin: origin.to_owned(), key, reason });
         let s = &self.service;
         if let Err(e) = ServiceNames::new(&s.prefix) {
             return invalid("service.prefix", e.to_string());
@@ -209,7 +210,10 @@ impl DaemonConfig {
             return invalid("service.idle_timeout_s", format!("must be finite and >= 0, got {}", s.idle_timeout_s));
         }
         if s.held_requests_per_client > 256 {
-            return invalid("service.held_requests_per_client", format!("must be 0..=256, got {}", s.held_requests_per_client));
+            return invalid(
+                "service.held_requests_per_client",
+                format!("must be 0..=256, got {}", s.held_requests_per_client),
+            );
         }
         let l = &self.limits;
         for (key, value, max) in [
@@ -270,7 +274,11 @@ mod tests {
 
     #[test]
     fn user_file_overrides_single_keys() {
-        let c = DaemonConfig::parse("[service]\nprefix = \"t/1\"\n[recording]\ndir = \"/tmp/r\"\ntasks = [\"pusht\"]", "test").unwrap();
+        let c = DaemonConfig::parse(
+            "[service]\nprefix = \"t/1\"\n[recording]\ndir = \"/tmp/r\"\ntasks = [\"pusht\"]",
+            "test",
+        )
+        .unwrap();
         assert_eq!(c.service.prefix, "t/1");
         assert_eq!(c.service.max_clients, 128, "other keys keep the default");
         assert!(c.records("pusht") && !c.records("close_box"));

@@ -1,0 +1,307 @@
+//! One open episode: its geometry and STAC workspace (allocated at begin, so a check
+//! allocates nothing), its cumulative scores, and the previous query's batch.
+
+use std::time::Instant;
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::prelude::ipc;
+use sentinel_core::baselines::{output_variance, temporal_min};
+use sentinel_core::calibration::QuantileRule;
+use sentinel_core::stac::{ChunkBatch, OverlapGeometry, StacError, StacSettings, StacWorkspace};
+use sentinel_core::wire::{
+    CheckHeader, CheckLayout, FrameHeader, MAX_DETECTORS, Verdict, detector, error_code, verdict_flags,
+};
+
+use crate::recorder::Recording;
+
+/// A check request as the daemon receives it: header and payload in the client's shared memory.
+pub type CheckRequest = ActiveRequest<ipc::Service, [f32], CheckHeader, Verdict, ()>;
+
+/// The previous query's batch, needed by the next check's distances.
+pub enum PrevBatch {
+    /// Query 0 comes next.
+    None,
+    /// The previous request itself, still borrowed from the client's shared memory (no copy).
+    Held(CheckRequest),
+    /// A copy (batch, then executed chunk if any), when the client holds too many episodes
+    /// for its share of borrowed requests.
+    Copied {
+        /// `B*h*|A|` floats, then `h*|A|` if `executed`.
+        data: Vec<f32>,
+        /// Whether the executed chunk follows the batch.
+        executed: bool,
+    },
+}
+
+/// A frame as the VLM monitor will read it: the newest one of the episode.
+#[derive(Debug, Default)]
+pub struct LatestFrame {
+    /// Its header.
+    pub header: FrameHeader,
+    /// `height * width * channels` bytes.
+    pub pixels: Vec<u8>,
+}
+
+/// How a check was refused: a wire error code and a short message.
+pub type CheckRefusal = (u32, String);
+
+/// Everything the daemon keeps per open episode.
+pub struct EpisodeState {
+    /// The episode id.
+    pub id: u64,
+    /// The client's node id.
+    pub client: u128,
+    /// Task name.
+    pub task: String,
+    /// Overlap geometry (h, k, |A|, mask).
+    pub geometry: OverlapGeometry,
+    /// B.
+    pub batch: usize,
+    /// S.
+    pub scalar_count: usize,
+    settings: StacSettings,
+    workspace: StacWorkspace,
+    thresholds: [f64; MAX_DETECTORS],
+    alarm_detectors: u32,
+    rule: Option<QuantileRule>,
+    scores: [f64; MAX_DETECTORS],
+    /// The index the next check must carry.
+    pub next_query: u64,
+    prev: PrevBatch,
+    /// Last request of this episode (idle timeout).
+    pub last_activity: Instant,
+    /// Recording buffers, when the task is recorded.
+    pub recording: Option<Recording>,
+    /// The newest frame, for the VLM monitor.
+    pub latest_frame: Option<LatestFrame>,
+}
+
+/// What an episode is scored with, resolved at begin.
+pub struct EpisodeScoring {
+    /// Kernel rules.
+    pub settings: StacSettings,
+    /// Thresholds per slot (+inf: none).
+    pub thresholds: [f64; MAX_DETECTORS],
+    /// Slots raising the combined alarm.
+    pub alarm_detectors: u32,
+    /// The comparison, `None` when uncalibrated.
+    pub rule: Option<QuantileRule>,
+}
+
+impl EpisodeState {
+    /// A fresh episode; allocates its STAC workspace for `batch` samples.
+    pub fn new(
+        id: u64,
+        client: u128,
+        task: String,
+        geometry: OverlapGeometry,
+        batch: usize,
+        scalar_count: usize,
+        scoring: EpisodeScoring,
+        recording: Option<Recording>,
+    ) -> Self {
+        Self {
+            id,
+            client,
+            task,
+            workspace: StacWorkspace::new(geometry.clone(), batch),
+            geometry,
+            batch,
+            scalar_count,
+            settings: scoring.settings,
+            thresholds: scoring.thresholds,
+            alarm_detectors: scoring.alarm_detectors,
+            rule: scoring.rule,
+            scores: [0.0; MAX_DETECTORS],
+            next_query: 0,
+            prev: PrevBatch::None,
+            last_activity: Instant::now(),
+            recording,
+            latest_frame: None,
+        }
+    }
+
+    /// Whether the task has no calibration.
+    pub fn uncalibrated(&self) -> bool {
+        self.rule.is_none()
+    }
+
+    /// Whether the previous batch is a borrowed request.
+    pub fn holds_request(&self) -> bool {
+        matches!(self.prev, PrevBatch::Held(_))
+    }
+
+    /// Checks a request's header against the episode (dims, order); `Ok` gives its layout.
+    pub fn accept(&self, header: &CheckHeader, payload_len: usize) -> Result<CheckLayout, CheckRefusal> {
+        let (h, a) = (self.geometry.horizon(), self.geometry.action_dim());
+        if header.batch as usize != self.batch
+            || header.horizon as usize != h
+            || header.action_dim as usize != a
+            || header.scalar_count as usize != self.scalar_count
+        {
+            return Err((
+                error_code::DIMS_MISMATCH,
+                format!(
+                    "B,h,|A|,S = {},{},{},{}; episode has {},{h},{a},{}",
+                    header.batch, header.horizon, header.action_dim, header.scalar_count, self.batch, self.scalar_count
+                ),
+            ));
+        }
+        let layout = header.layout();
+        if layout.total() != payload_len {
+            return Err((
+                error_code::PAYLOAD_LENGTH,
+                format!("payload has {payload_len} floats, header announces {}", layout.total()),
+            ));
+        }
+        if header.query_index != self.next_query {
+            return Err((
+                error_code::OUT_OF_ORDER,
+                format!("query index {}, expected {}", header.query_index, self.next_query),
+            ));
+        }
+        Ok(layout)
+    }
+
+    /// Scores one accepted query (payload validated finite) into `verdict`.
+    pub fn score(&mut self, layout: &CheckLayout, payload: &[f32], verdict: &mut Verdict) -> Result<(), CheckRefusal> {
+        let geometry = &self.geometry;
+        let curr = ChunkBatch::new(layout.batch(payload), self.batch, geometry)
+            .map_err(|e| (error_code::DIMS_MISMATCH, e.to_string()))?;
+        let mut mask =
+            (1u32 << detector::STAC_MMD) | (1 << detector::STAC_KL_FORWARD) | (1 << detector::STAC_KL_REVERSE);
+        mask |= 1 << detector::OUTPUT_VARIANCE;
+        let values = &mut verdict.values;
+        let prev: Option<(&[f32], Option<&[f32]>)> = match &self.prev {
+            PrevBatch::None => None,
+            PrevBatch::Held(request) => {
+                let p: &[f32] = request.payload();
+                let l = request.user_header().layout();
+                Some((l.batch(p), l.executed(p)))
+            }
+            PrevBatch::Copied { data, executed } => {
+                let n = layout.batch_len;
+                Some((&data[..n], executed.then(|| &data[n..])))
+            }
+        };
+        if let Some((prev_batch, prev_executed)) = prev {
+            let prev_batch = ChunkBatch::new(prev_batch, self.batch, geometry)
+                .map_err(|e| (error_code::INTERNAL, format!("previous batch: {e}")))?;
+            let d = self.workspace.distances(prev_batch, curr, &self.settings).map_err(|e| match e {
+                StacError::NonFinite { .. } => (error_code::NON_FINITE, e.to_string()),
+                e => (error_code::INTERNAL, e.to_string()),
+            })?;
+            values[detector::STAC_MMD] = d.mmd;
+            values[detector::STAC_KL_FORWARD] = d.kl_forward;
+            values[detector::STAC_KL_REVERSE] = d.kl_reverse;
+            verdict.mmd_gamma = d.gamma;
+            verdict.kde_bandwidth = d.bandwidth;
+            if let Some(exec) = prev_executed {
+                values[detector::TEMPORAL_MIN] = temporal_min(exec, curr, geometry);
+                mask |= 1 << detector::TEMPORAL_MIN;
+            }
+        } else if layout.executed_len > 0 {
+            mask |= 1 << detector::TEMPORAL_MIN; // 0 at query 0, as offline
+        }
+        values[detector::OUTPUT_VARIANCE] = output_variance(curr, geometry);
+        for (i, &s) in layout.scalars(payload).iter().enumerate() {
+            values[detector::SCALAR_BASE + i] = s as f64;
+            mask |= 1 << (detector::SCALAR_BASE + i);
+        }
+        let mut alarms = 0u32;
+        for slot in 0..MAX_DETECTORS {
+            if mask & (1 << slot) == 0 {
+                continue;
+            }
+            self.scores[slot] += values[slot].max(0.0);
+            if let Some(rule) = self.rule
+                && rule.alarm(self.scores[slot], self.thresholds[slot])
+            {
+                alarms |= 1 << slot;
+            }
+        }
+        verdict.scores = self.scores;
+        verdict.thresholds = self.thresholds;
+        verdict.detector_mask = mask;
+        verdict.alarm_mask = alarms;
+        verdict.alarm_detectors = self.alarm_detectors;
+        verdict.flags = 0;
+        if self.rule.is_none() {
+            verdict.flags |= verdict_flags::UNCALIBRATED;
+        } else if alarms & self.alarm_detectors != 0 {
+            verdict.flags |= verdict_flags::ALARM;
+        }
+        if let Some(r) = self.recording.as_mut() {
+            r.push_query(layout.batch(payload), layout.executed(payload), layout.scalars(payload));
+        }
+        Ok(())
+    }
+
+    /// After a scored query: keeps its request as the previous batch, borrowed if `hold`,
+    /// copied otherwise. Returns `(held before, held now)`.
+    pub fn keep_previous(&mut self, request: CheckRequest, hold: bool) -> (bool, bool) {
+        let was_held = self.holds_request();
+        self.next_query += 1;
+        if hold {
+            self.prev = PrevBatch::Held(request);
+            return (was_held, true);
+        }
+        let layout = request.user_header().layout();
+        let payload: &[f32] = request.payload();
+        let keep = layout.batch_len + layout.executed_len;
+        match &mut self.prev {
+            PrevBatch::Copied { data, executed } => {
+                data.clear();
+                data.extend_from_slice(&payload[..keep]);
+                *executed = layout.executed_len > 0;
+            }
+            prev => {
+                // First copy of this episode: one allocation sized for batch + executed chunk.
+                let mut data = Vec::with_capacity(layout.batch_len + self.geometry.chunk_len());
+                data.extend_from_slice(&payload[..keep]);
+                *prev = PrevBatch::Copied { data, executed: layout.executed_len > 0 };
+            }
+        }
+        (was_held, false)
+    }
+
+    /// Lets go of a borrowed previous request (episode end). Returns whether one was held.
+    pub fn release_previous(&mut self) -> bool {
+        let was_held = self.holds_request();
+        self.prev = PrevBatch::None;
+        was_held
+    }
+
+    /// Keeps `pixels` as the newest frame (reusing the buffer) and records it if asked.
+    pub fn store_frame(&mut self, header: &FrameHeader, pixels: &[u8]) {
+        let frame = self.latest_frame.get_or_insert_with(LatestFrame::default);
+        frame.header = *header;
+        frame.pixels.clear();
+        frame.pixels.extend_from_slice(pixels);
+        if let Some(r) = self.recording.as_mut() {
+            r.push_frame(header.height as usize, header.width as usize, header.channels as usize, header.step, pixels);
+        }
+        self.last_activity = Instant::now();
+    }
+}
+
+/// Index of the first value that is NaN, infinite or above 1e15 in magnitude (the STAC
+/// kernels' limit), if any.
+pub fn first_bad_value(payload: &[f32]) -> Option<usize> {
+    // Branch-free scan first (vectorises); locate only when something is wrong.
+    let all_ok = payload.iter().fold(true, |ok, v| ok & (v.abs() <= 1e15));
+    if all_ok { None } else { payload.iter().position(|v| !(v.abs() <= 1e15)) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_values_are_found() {
+        assert_eq!(first_bad_value(&[0.0, 1.0, -1e15]), None);
+        assert_eq!(first_bad_value(&[0.0, f32::NAN, 1.0]), Some(1));
+        assert_eq!(first_bad_value(&[0.0, 1.0, f32::NEG_INFINITY]), Some(2));
+        assert_eq!(first_bad_value(&[2e15]), Some(0));
+    }
+}

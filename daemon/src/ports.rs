@@ -1,0 +1,137 @@
+//! The daemon's iceoryx2 services and ports, created (or re-opened after a crash) at start.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, FrameHeader, ServiceNames, Verdict};
+
+use crate::config::DaemonConfig;
+
+/// Every port the event loop serves.
+pub struct Ports {
+    /// The daemon's node.
+    pub node: Node<ipc::Service>,
+    /// HELLO, BEGIN, END, STATUS, BYE.
+    pub control: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    /// Checks.
+    pub check: Server<ipc::Service, [f32], CheckHeader, Verdict, ()>,
+    /// Frames.
+    pub frames: Subscriber<ipc::Service, [u8], FrameHeader>,
+    names: ServiceNames,
+}
+
+/// Why the services could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum PortsError {
+    /// An iceoryx2 call failed.
+    #[error("{what}: {detail}")]
+    Ipc {
+        /// What was being done.
+        what: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Another daemon serves the prefix.
+    #[error("another sentineld already serves prefix {0:?}")]
+    AlreadyServed(String),
+}
+
+fn ipc_err<E: core::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> PortsError {
+    let what = what.into();
+    move |e| PortsError::Ipc { what, detail: format!("{e:?}") }
+}
+
+fn service_name(name: &str) -> Result<ServiceName, PortsError> {
+    ServiceName::new(name).map_err(ipc_err(format!("service name {name:?}")))
+}
+
+impl Ports {
+    /// Cleans up dead nodes, then creates (or opens, when live clients still hold them from a
+    /// previous daemon) every service with the configured capacities.
+    /// The listener for the clients' wake-up notifications comes separately, so a WaitSet can
+    /// borrow it while the ports are in use.
+    pub fn create(config: &DaemonConfig) -> Result<(Ports, Listener<ipc::Service>), PortsError> {
+        let names = ServiceNames::new(&config.service.prefix).map_err(ipc_err("service prefix"))?;
+        let dead = crate::liveness::clean_dead_nodes(Config::global_config());
+        if dead > 0 {
+            tracing::info!(dead, "removed stale resources of dead nodes");
+        }
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("sentineld").map_err(ipc_err("node name"))?)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc_err("creating the node"))?;
+        let s = &config.service;
+        let clients = s.max_clients + 8;
+        let nodes = s.max_clients + 16;
+
+        let control_service = node
+            .service_builder(&service_name(&names.control())?)
+            .request_response::<ControlRequest, ControlResponse>()
+            .max_servers(2)
+            .max_clients(clients)
+            .max_nodes(nodes)
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .open_or_create()
+            .map_err(ipc_err(format!("creating {}", names.control())))?;
+        if control_service.dynamic_config().number_of_servers() > 0 {
+            return Err(PortsError::AlreadyServed(names.prefix().to_owned()));
+        }
+        let check_service = node
+            .service_builder(&service_name(&names.check())?)
+            .request_response::<[f32], Verdict>()
+            .request_user_header::<CheckHeader>()
+            .max_servers(2)
+            .max_clients(clients)
+            .max_nodes(nodes)
+            // One request in flight, plus the previous ones the daemon keeps borrowed.
+            .max_active_requests_per_client(s.held_requests_per_client + 2)
+            .max_loaned_requests(2)
+            .max_response_buffer_size(2)
+            .open_or_create()
+            .map_err(ipc_err(format!("creating {}", names.check())))?;
+        let frames_service = node
+            .service_builder(&service_name(&names.frames())?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(clients)
+            .max_subscribers(2)
+            .max_nodes(nodes)
+            .subscriber_max_buffer_size(2)
+            .subscriber_max_borrowed_samples(2)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(ipc_err(format!("creating {}", names.frames())))?;
+        let wake_service = node
+            .service_builder(&service_name(&names.daemon_wake())?)
+            .event()
+            .max_notifiers(clients + 8)
+            .max_listeners(2)
+            .max_nodes(nodes)
+            .open_or_create()
+            .map_err(ipc_err(format!("creating {}", names.daemon_wake())))?;
+
+        let control = control_service.server_builder().create().map_err(ipc_err("control server"))?;
+        let check = check_service.server_builder().create().map_err(ipc_err("check server"))?;
+        let frames =
+            frames_service.subscriber_builder().buffer_size(2).create().map_err(ipc_err("frames subscriber"))?;
+        let wake = wake_service.listener_builder().create().map_err(ipc_err("wake-up listener"))?;
+        Ok((Ports { node, control, check, frames, names }, wake))
+    }
+
+    /// The service names.
+    pub fn names(&self) -> &ServiceNames {
+        &self.names
+    }
+
+    /// A notifier on a client's wake-up service (`None` if the client has none).
+    pub fn client_notifier(&self, node_id: u128) -> Option<Notifier<ipc::Service>> {
+        let name = ServiceName::new(&self.names.client_wake(node_id)).ok()?;
+        let service = self.node.service_builder(&name).event().open().ok()?;
+        service.notifier_builder().create().ok()
+    }
+}
