@@ -60,6 +60,11 @@ impl Monitor {
         self.conn.limits
     }
 
+    /// The daemon's service-name prefix.
+    pub fn prefix(&self) -> &str {
+        self.conn.names().prefix()
+    }
+
     /// The daemon's process id.
     pub fn daemon_pid(&self) -> u32 {
         self.conn.daemon_pid

@@ -100,7 +100,7 @@ impl Ports {
             .max_publishers(clients)
             .max_subscribers(2)
             .max_nodes(nodes)
-            .subscriber_max_buffer_size(2)
+            .subscriber_max_buffer_size(4)
             .subscriber_max_borrowed_samples(2)
             .history_size(0)
             .enable_safe_overflow(true)
@@ -118,7 +118,7 @@ impl Ports {
         let control = control_service.server_builder().create().map_err(ipc_err("control server"))?;
         let check = check_service.server_builder().create().map_err(ipc_err("check server"))?;
         let frames =
-            frames_service.subscriber_builder().buffer_size(2).create().map_err(ipc_err("frames subscriber"))?;
+            frames_service.subscriber_builder().buffer_size(4).create().map_err(ipc_err("frames subscriber"))?;
         let wake = wake_service.listener_builder().create().map_err(ipc_err("wake-up listener"))?;
         Ok((Ports { node, control, check, frames, names }, wake))
     }

@@ -518,7 +518,15 @@ impl Daemon {
 
     fn drain_frames(&mut self) -> usize {
         let mut n = 0;
-        while let Ok(Some(sample)) = self.ports.frames.receive() {
+        loop {
+            let sample = match self.ports.frames.receive() {
+                Ok(Some(sample)) => sample,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "cannot receive frames");
+                    break;
+                }
+            };
             n += 1;
             let header = *sample.user_header();
             let pixels: &[u8] = sample.payload();
@@ -526,6 +534,7 @@ impl Daemon {
                 && header.payload_len() == pixels.len()
                 && !pixels.is_empty()
                 && pixels.len() <= self.config.limits.max_frame_bytes;
+            tracing::trace!(step = header.step, len = pixels.len(), "frame received");
             match self.episodes.get_mut(&header.episode_id) {
                 Some(episode) if ok => episode.store_frame(&header, pixels),
                 _ => {
