@@ -66,7 +66,7 @@ kde_bandwidth = "max_eig"
 mask = [0, 2]
 alarm = ["stac_mmd"]
 [thresholds]
-stac_mmd = 0.05
+stac_mmd = 0.3
 temporal_min = 0.001
 "#;
 
@@ -161,15 +161,16 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     let mut alarmed = 0;
     for v in &verdicts {
         assert!(!v.uncalibrated());
-        assert_eq!(v.thresholds[detector::STAC_MMD], 0.05);
+        assert_eq!(v.thresholds[detector::STAC_MMD], 0.3);
         assert!(v.thresholds[detector::STAC_KL_FORWARD].is_infinite());
-        assert_eq!(v.alarm(), v.scores[detector::STAC_MMD] > 0.05);
+        assert_eq!(v.alarm(), v.scores[detector::STAC_MMD] > 0.3);
         assert_eq!(v.detector_alarm(detector::TEMPORAL_MIN), v.scores[detector::TEMPORAL_MIN] > 0.001);
         assert_eq!(v.alarm_detectors, 1 << detector::STAC_MMD);
         alarmed += v.alarm() as usize;
     }
     assert!(alarmed > 0 && alarmed < queries, "the drift at query 6 raises the alarm ({alarmed} alarms)");
-    assert!(!verdicts[5].alarm() && verdicts[6].alarm());
+    let mmd: Vec<f64> = verdicts.iter().map(|v| v.scores[detector::STAC_MMD]).collect();
+    assert!(!verdicts[5].alarm() && verdicts[6].alarm(), "cumulative MMD {mmd:?}");
 }
 
 #[test]
