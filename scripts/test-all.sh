@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Sets up a fresh machine and runs every test of the project: formatting and lints, the Rust
+# unit, property and integration tests (which start real `sentineld` processes under unique
+# service-name prefixes), then the Python tests against NumPy.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+"$root/scripts/setup.sh"
+python="$root/.venv/bin/python"
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+echo "== cargo clippy"
+cargo clippy --workspace --all-targets -- -D warnings
+echo "== cargo test"
+cargo build --workspace --bins
+cargo test --workspace
+
+echo "== python tests"
+export SENTINEL_BIN="$root/target/debug/sentinel" SENTINELD_BIN="$root/target/debug/sentineld"
+if [[ -x "$root/scripts/test-python.sh" ]]; then
+    "$root/scripts/test-python.sh"
+else
+    "$python" -m pytest -q tests/python
+fi
