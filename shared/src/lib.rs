@@ -14,6 +14,7 @@ pub mod baselines;
 pub mod calibration;
 pub mod episode;
 pub mod metrics;
+pub mod prompts;
 pub mod score;
 pub mod stac;
 pub mod task;

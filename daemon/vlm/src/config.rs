@@ -1,0 +1,513 @@
+//! The VLM monitor's configuration: serde + TOML data, validated once with messages that name the bad key.
+//!
+//! ```toml
+//! [provider]
+//! kind = "openai"               # openai | openai_compatible | anthropic | gemini
+//! model = "gpt-4o"
+//! api_key_env = "OPENAI_API_KEY"
+//! detail = "low"
+//!
+//! [task]                        # defaults for every task
+//! schedule = { fractions = [0.5, 1.0] }
+//! variants = ["video_qa"]
+//!
+//! [tasks.close_box]             # a task of its own (a complete table; unset keys take the defaults)
+//! variants = ["video_qa", "video_qa_success_video", "video_qa_goal_images"]
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use sentinel_core::prompts::PromptVariant;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ConfigError, VlmError};
+use crate::secret::ApiKey;
+
+/// The whole VLM configuration: where to send queries, how hard to try, how much to spend, and per task
+/// what to ask and when.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmConfig {
+    /// The model and the API that serves it.
+    pub provider: ProviderConfig,
+    /// Timeouts and retries of one request.
+    #[serde(default)]
+    pub retry: RetryConfig,
+    /// Limits shared by all episodes.
+    #[serde(default)]
+    pub limits: Limits,
+    /// Settings for tasks without a `[tasks.NAME]` table of their own.
+    #[serde(default)]
+    pub task: TaskVlmConfig,
+    /// Per-task settings, by task name.
+    #[serde(default)]
+    pub tasks: BTreeMap<String, TaskVlmConfig>,
+}
+
+/// Which API speaks to the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProviderKind {
+    /// OpenAI Chat Completions at api.openai.com.
+    Openai,
+    /// Any server speaking the Chat Completions API (vLLM, SGLang, Ollama, llama.cpp, gateways); needs `base_url`.
+    OpenaiCompatible,
+    /// Anthropic Messages.
+    Anthropic,
+    /// Google Gemini `generateContent`.
+    Gemini,
+}
+
+impl ProviderKind {
+    /// The API root used when `base_url` is not set.
+    pub fn default_base_url(self) -> Option<&'static str> {
+        match self {
+            ProviderKind::Openai => Some("https://api.openai.com/v1"),
+            ProviderKind::OpenaiCompatible => None,
+            ProviderKind::Anthropic => Some("https://api.anthropic.com"),
+            ProviderKind::Gemini => Some("https://generativelanguage.googleapis.com"),
+        }
+    }
+}
+
+/// OpenAI's image `detail` setting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageDetail {
+    /// 512 x 512, fixed token cost (what the paper's reference used).
+    Low,
+    /// Full resolution tiles.
+    High,
+    /// The server decides.
+    Auto,
+}
+
+/// The name of the Chat Completions field that limits the answer's length.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaxTokensField {
+    /// `max_tokens` (older models and most compatible servers).
+    MaxTokens,
+    /// `max_completion_tokens` (OpenAI's reasoning models require it).
+    MaxCompletionTokens,
+}
+
+/// Where Gemini's key goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GeminiKeyIn {
+    /// The `x-goog-api-key` header (kept out of URLs and so out of proxy logs).
+    Header,
+    /// The `key` query parameter.
+    Query,
+}
+
+/// The model and the API that serves it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProviderConfig {
+    /// Which API.
+    pub kind: ProviderKind,
+    /// The model name as the API knows it (`gpt-4o`, `claude-sonnet-4-5`, `gemini-2.5-pro`, `Qwen/Qwen2.5-VL-7B-Instruct`).
+    pub model: String,
+    /// The API root (`https://api.openai.com/v1`, `http://localhost:8000/v1`); defaults per kind.
+    #[serde(default)]
+    pub base_url: Option<String>,
+    /// The environment variable holding the key; required except for `openai_compatible`.
+    #[serde(default)]
+    pub api_key_env: Option<String>,
+    /// OpenAI image detail; unset leaves the server's default.
+    #[serde(default)]
+    pub detail: Option<ImageDetail>,
+    /// Sampling temperature (0: as deterministic as the API allows).
+    #[serde(default)]
+    pub temperature: f64,
+    /// The most tokens an answer may have.
+    #[serde(default = "default_max_tokens")]
+    pub max_tokens: u32,
+    /// The field name for `max_tokens` (Chat Completions only).
+    #[serde(default = "default_max_tokens_field")]
+    pub max_tokens_field: MaxTokensField,
+    /// The `anthropic-version` header.
+    #[serde(default = "default_anthropic_version")]
+    pub anthropic_version: String,
+    /// Where Gemini's key goes.
+    #[serde(default = "default_gemini_key_in")]
+    pub gemini_key_in: GeminiKeyIn,
+}
+
+fn default_max_tokens() -> u32 {
+    1000
+}
+fn default_max_tokens_field() -> MaxTokensField {
+    MaxTokensField::MaxTokens
+}
+fn default_anthropic_version() -> String {
+    "2023-06-01".to_owned()
+}
+fn default_gemini_key_in() -> GeminiKeyIn {
+    GeminiKeyIn::Header
+}
+
+impl ProviderConfig {
+    /// The API root, without a trailing slash.
+    pub fn base_url(&self) -> &str {
+        self.base_url.as_deref().or(self.kind.default_base_url()).unwrap_or("").trim_end_matches('/')
+    }
+
+    /// Reads the key from the environment variable named by `api_key_env`.
+    pub fn api_key(&self) -> Result<Option<ApiKey>, VlmError> {
+        match &self.api_key_env {
+            None => Ok(None),
+            Some(var) => match ApiKey::from_env(var) {
+                Some(key) => Ok(Some(key)),
+                None => Err(VlmError::MissingApiKey { env: var.clone() }),
+            },
+        }
+    }
+}
+
+/// Timeouts and retries of one request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetryConfig {
+    /// The longest one attempt may take, connect to last byte, in seconds.
+    pub timeout_s: f64,
+    /// Attempts after the first one, on timeouts, connection errors, 408, 429 and 5xx.
+    pub retries: u32,
+    /// The first back-off wait, in seconds; it doubles per retry, with jitter in [50%, 100%].
+    pub backoff_initial_s: f64,
+    /// The longest back-off wait, in seconds.
+    pub backoff_max_s: f64,
+    /// The longest `Retry-After` honoured, in seconds; a server asking for more is given up on.
+    pub retry_after_max_s: f64,
+}
+
+impl Default for RetryConfig {
+    fn default() -> Self {
+        RetryConfig {
+            timeout_s: 60.0,
+            retries: 2,
+            backoff_initial_s: 1.0,
+            backoff_max_s: 30.0,
+            retry_after_max_s: 120.0,
+        }
+    }
+}
+
+impl RetryConfig {
+    /// The per-attempt timeout.
+    pub fn timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.timeout_s)
+    }
+}
+
+/// Limits shared by all episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Limits {
+    /// Requests in flight at once, over all episodes.
+    pub max_concurrent: usize,
+    /// Requests started in any 60 s window, over all episodes (retries count).
+    pub requests_per_minute: u32,
+    /// Threads of the monitor's own runtime.
+    pub worker_threads: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits { max_concurrent: 4, requests_per_minute: 60, worker_threads: 2 }
+    }
+}
+
+/// When an episode asks the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// At these fractions of the episode's time limit (the paper: `[0.5, 1.0]`).
+    Fractions(Vec<f64>),
+    /// Every this many seconds of episode time (first at that time, not at 0).
+    EverySeconds(f64),
+    /// At every policy query (every tick) while no request of the episode is in flight.
+    EveryQuery,
+}
+
+/// What an unparsable answer counts as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UnparsablePolicy {
+    /// A failure (as the paper's reference did), flagged as unparsable in the status.
+    Failure,
+    /// No vote: it raises no alarm.
+    Ignore,
+}
+
+/// What one task asks, when, and how much it may spend.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskVlmConfig {
+    /// When to ask.
+    pub schedule: Schedule,
+    /// The prompts of one query; more than one is an ensemble decided by majority vote (votes > n/2).
+    pub variants: Vec<PromptVariant>,
+    /// nu: the video keeps a frame every `nu * k` environment steps (and always the newest).
+    pub nu: u32,
+    /// The most frames of the current video sent (0: no limit); longer videos are thinned evenly,
+    /// keeping the first and the newest frame.
+    pub max_frames: usize,
+    /// The most reference frames (success video or goal images) sent (0: no limit).
+    pub max_reference_frames: usize,
+    /// JPEG quality, 1 to 100.
+    pub jpeg_quality: u8,
+    /// What an unparsable answer counts as.
+    pub unparsable: UnparsablePolicy,
+    /// The most model requests one episode may start (each prompt variant of a query is one; retries are not).
+    pub calls_per_episode: u32,
+}
+
+impl Default for TaskVlmConfig {
+    fn default() -> Self {
+        TaskVlmConfig {
+            schedule: Schedule::Fractions(vec![0.5, 1.0]),
+            variants: vec![PromptVariant::VideoQa],
+            nu: 1,
+            max_frames: 64,
+            max_reference_frames: 16,
+            jpeg_quality: 85,
+            unparsable: UnparsablePolicy::Failure,
+            calls_per_episode: 16,
+        }
+    }
+}
+
+impl VlmConfig {
+    /// Parses and validates a TOML document.
+    pub fn from_toml_str(text: &str) -> Result<VlmConfig, VlmError> {
+        let config: VlmConfig = toml::from_str(text).map_err(|e| VlmError::Toml(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads, parses and validates a TOML file.
+    pub fn load(path: &Path) -> Result<VlmConfig, VlmError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| VlmError::Io { path: path.display().to_string(), source })?;
+        VlmConfig::from_toml_str(&text).map_err(|e| match e {
+            VlmError::Toml(message) => VlmError::Toml(format!("{}: {message}", path.display())),
+            other => other,
+        })
+    }
+
+    /// The settings of task `name`: its own table, else `[task]`.
+    pub fn task_settings(&self, name: &str) -> &TaskVlmConfig {
+        self.tasks.get(name).unwrap_or(&self.task)
+    }
+
+    /// Checks every value; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let p = &self.provider;
+        if p.model.trim().is_empty() {
+            return Err(ConfigError::new("provider.model", "must name the model"));
+        }
+        match &p.base_url {
+            Some(url) if !(url.starts_with("http://") || url.starts_with("https://")) => {
+                return Err(ConfigError::new(
+                    "provider.base_url",
+                    format!("`{url}` must start with http:// or https://"),
+                ));
+            }
+            None if p.kind == ProviderKind::OpenaiCompatible => {
+                return Err(ConfigError::new(
+                    "provider.base_url",
+                    "is required for kind = \"openai_compatible\" (e.g. \"http://localhost:8000/v1\")",
+                ));
+            }
+            _ => {}
+        }
+        match &p.api_key_env {
+            None if p.kind != ProviderKind::OpenaiCompatible => {
+                return Err(ConfigError::new(
+                    "provider.api_key_env",
+                    "must name the environment variable holding the key (e.g. \"OPENAI_API_KEY\")",
+                ));
+            }
+            Some(var) if var.is_empty() || var.contains('=') || var.contains('\0') => {
+                return Err(ConfigError::new("provider.api_key_env", "must be an environment variable name"));
+            }
+            _ => {}
+        }
+        if p.detail.is_some() && !matches!(p.kind, ProviderKind::Openai | ProviderKind::OpenaiCompatible) {
+            return Err(ConfigError::new("provider.detail", "applies to the Chat Completions API only"));
+        }
+        if !(p.temperature.is_finite() && (0.0..=2.0).contains(&p.temperature)) {
+            return Err(ConfigError::new("provider.temperature", "must be in [0, 2]"));
+        }
+        if p.max_tokens == 0 {
+            return Err(ConfigError::new("provider.max_tokens", "must be at least 1"));
+        }
+        if p.anthropic_version.trim().is_empty() {
+            return Err(ConfigError::new("provider.anthropic_version", "must not be empty"));
+        }
+        let r = &self.retry;
+        positive_seconds("retry.timeout_s", r.timeout_s)?;
+        non_negative_seconds("retry.backoff_initial_s", r.backoff_initial_s)?;
+        non_negative_seconds("retry.backoff_max_s", r.backoff_max_s)?;
+        non_negative_seconds("retry.retry_after_max_s", r.retry_after_max_s)?;
+        if r.retries > 20 {
+            return Err(ConfigError::new("retry.retries", "must be at most 20"));
+        }
+        let l = &self.limits;
+        if l.max_concurrent == 0 {
+            return Err(ConfigError::new("limits.max_concurrent", "must be at least 1"));
+        }
+        if l.requests_per_minute == 0 {
+            return Err(ConfigError::new("limits.requests_per_minute", "must be at least 1"));
+        }
+        if l.worker_threads == 0 || l.worker_threads > 64 {
+            return Err(ConfigError::new("limits.worker_threads", "must be in 1..=64"));
+        }
+        self.task.validate("task")?;
+        for (name, task) in &self.tasks {
+            task.validate(&format!("tasks.{name}"))?;
+        }
+        Ok(())
+    }
+}
+
+impl TaskVlmConfig {
+    /// Checks every value; `prefix` is the table's key (`task`, `tasks.pusht`).
+    pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{prefix}.{k}");
+        match &self.schedule {
+            Schedule::Fractions(fractions) => {
+                if fractions.is_empty() {
+                    return Err(ConfigError::new(key("schedule.fractions"), "must list at least one fraction"));
+                }
+                if fractions.iter().any(|f| !(f.is_finite() && *f > 0.0 && *f <= 1.0)) {
+                    return Err(ConfigError::new(key("schedule.fractions"), "each fraction must be in (0, 1]"));
+                }
+                if fractions.windows(2).any(|w| w[0] >= w[1]) {
+                    return Err(ConfigError::new(key("schedule.fractions"), "must be strictly increasing"));
+                }
+            }
+            Schedule::EverySeconds(seconds) => positive_seconds(&key("schedule.every_seconds"), *seconds)?,
+            Schedule::EveryQuery => {}
+        }
+        if self.variants.is_empty() {
+            return Err(ConfigError::new(key("variants"), "must list at least one prompt variant"));
+        }
+        for (i, v) in self.variants.iter().enumerate() {
+            if self.variants[..i].contains(v) {
+                return Err(ConfigError::new(key("variants"), format!("lists `{v}` twice")));
+            }
+        }
+        if self.nu == 0 {
+            return Err(ConfigError::new(key("nu"), "must be at least 1"));
+        }
+        if self.max_frames == 1 {
+            return Err(ConfigError::new(key("max_frames"), "must be 0 (no limit) or at least 2 (first and newest)"));
+        }
+        if !(1..=100).contains(&self.jpeg_quality) {
+            return Err(ConfigError::new(key("jpeg_quality"), "must be in 1..=100"));
+        }
+        if (self.calls_per_episode as usize) < self.variants.len() {
+            return Err(ConfigError::new(
+                key("calls_per_episode"),
+                format!("must allow at least one query of {} prompt variants", self.variants.len()),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn positive_seconds(key: &str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 && value < 1e7 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(key, "must be a positive number of seconds"))
+    }
+}
+
+fn non_negative_seconds(key: &str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && (0.0..1e7).contains(&value) {
+        Ok(())
+    } else {
+        Err(ConfigError::new(key, "must be a non-negative number of seconds"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = "[provider]\nkind = \"openai\"\nmodel = \"gpt-4o\"\napi_key_env = \"OPENAI_API_KEY\"\n";
+
+    #[test]
+    fn minimal_config_takes_the_papers_defaults() {
+        let c = VlmConfig::from_toml_str(MINIMAL).unwrap();
+        assert_eq!(c.provider.temperature, 0.0);
+        assert_eq!(c.provider.max_tokens, 1000);
+        assert_eq!(c.provider.base_url(), "https://api.openai.com/v1");
+        assert_eq!(c.task.schedule, Schedule::Fractions(vec![0.5, 1.0]));
+        assert_eq!(c.task.variants, vec![PromptVariant::VideoQa]);
+        assert_eq!(c.task.unparsable, UnparsablePolicy::Failure);
+    }
+
+    #[test]
+    fn schedules_and_tasks_parse() {
+        let text = format!(
+            "{MINIMAL}[task]\nschedule = \"every_query\"\n[tasks.pusht]\nschedule = {{ every_seconds = 2.5 }}\n\
+             variants = [\"video_qa\", \"video_qa_goal_images\", \"video_qa_success_video\"]\nnu = 2\n"
+        );
+        let c = VlmConfig::from_toml_str(&text).unwrap();
+        assert_eq!(c.task.schedule, Schedule::EveryQuery);
+        let t = c.task_settings("pusht");
+        assert_eq!(t.schedule, Schedule::EverySeconds(2.5));
+        assert_eq!(t.variants.len(), 3);
+        assert_eq!(t.nu, 2);
+        assert_eq!(c.task_settings("close_box").nu, 1);
+    }
+
+    fn error_of(text: &str) -> String {
+        VlmConfig::from_toml_str(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        assert!(error_of(&format!("{MINIMAL}[retry]\ntimeout_s = 0\n")).contains("retry.timeout_s"));
+        assert!(
+            error_of(&format!("{MINIMAL}[tasks.pusht]\nschedule = {{ fractions = [1.0, 0.5] }}\n"))
+                .contains("tasks.pusht.schedule.fractions")
+        );
+        assert!(error_of(&format!("{MINIMAL}[task]\nvariants = []\n")).contains("task.variants"));
+        assert!(
+            error_of(&format!("{MINIMAL}[limits]\nrequests_per_minute = 0\n")).contains("limits.requests_per_minute")
+        );
+        assert!(error_of("[provider]\nkind = \"anthropic\"\nmodel = \"claude\"\n").contains("provider.api_key_env"));
+        assert!(error_of("[provider]\nkind = \"openai_compatible\"\nmodel = \"qwen\"\n").contains("provider.base_url"));
+        assert!(
+            error_of(&format!("{MINIMAL}[task]\nvariants = [\"video_qa\"]\ncalls_per_episode = 0\n"))
+                .contains("task.calls_per_episode")
+        );
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        let e = error_of(&format!("{MINIMAL}temprature = 0.5\n"));
+        assert!(e.contains("temprature"), "{e}");
+        let e = error_of(&format!("{MINIMAL}[task]\nvariant = [\"video_qa\"]\n"));
+        assert!(e.contains("variant"), "{e}");
+        let e = error_of(&format!("{MINIMAL}[task]\nvariants = [\"video\"]\n"));
+        assert!(e.contains("video"), "{e}");
+    }
+
+    #[test]
+    fn missing_key_variable_is_named() {
+        let mut c = VlmConfig::from_toml_str(MINIMAL).unwrap();
+        c.provider.api_key_env = Some("SENTINEL_TEST_UNSET_KEY_VARIABLE".into());
+        let e = c.provider.api_key().unwrap_err().to_string();
+        assert!(e.contains("SENTINEL_TEST_UNSET_KEY_VARIABLE"), "{e}");
+    }
+}
