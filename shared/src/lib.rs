@@ -7,6 +7,7 @@
 //! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
 //! - [`calibration`]: conformal and reference thresholds from successful rollouts.
 //! - [`metrics`]: episode-level detection metrics.
+//! - [`prompts`]: the VLM monitor's prompts (paper appendix B.4) and the answer parser.
 //! - [`task`]: per-task settings (horizons, mask, STAC rules) as TOML data.
 //! - [`wire`]: the shared-memory wire format spoken between `sentineld` and its clients.
 

@@ -341,3 +341,15 @@ fn the_key_never_shows_in_errors_debug_or_records() {
     let error = record.answers[0].error.clone().unwrap();
     assert!(error.contains("connection failed") && !error.contains(KEY), "{error}");
 }
+
+#[test]
+fn every_config_example_in_the_docs_is_valid() {
+    let doc = include_str!("../../../docs/vlm.md");
+    let examples: Vec<&str> = doc.split("```toml\n").skip(1).map(|rest| rest.split("```").next().unwrap()).collect();
+    assert!(examples.len() >= 6, "found {} examples", examples.len());
+    for example in examples {
+        if let Err(error) = VlmConfig::from_toml_str(example) {
+            panic!("docs/vlm.md example does not load: {error}\n{example}");
+        }
+    }
+}
