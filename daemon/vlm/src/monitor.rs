@@ -229,3 +229,10 @@ impl EpisodeShared {
         self.in_flight.store(false, Ordering::Release);
     }
 }
+
+// The daemon moves episodes between threads and shares the monitor.
+const _: () = {
+    const fn send_sync<T: Send + Sync>() {}
+    send_sync::<VlmMonitor>();
+    send_sync::<VlmEpisode>();
+};
