@@ -42,6 +42,17 @@ pub struct EpisodeInfo {
     pub references: Arc<ReferenceFrames>,
 }
 
+impl ReferenceFrames {
+    /// References from the camera frames of successful rollouts (each first to last frame): the
+    /// success video is the first rollout, the goal images are every rollout's last frame.
+    pub fn from_successful_rollouts(rollouts: &[Vec<Frame>]) -> ReferenceFrames {
+        ReferenceFrames {
+            success_video: rollouts.first().cloned().unwrap_or_default(),
+            goal_images: rollouts.iter().filter_map(|r| r.last().cloned()).collect(),
+        }
+    }
+}
+
 impl EpisodeInfo {
     /// Checks the fields and that `task` has the references its variants need.
     pub fn validate(&self, task: &TaskVlmConfig) -> Result<(), VlmError> {
@@ -256,4 +267,18 @@ fn build_prompt(variant: PromptVariant, info: &EpisodeInfo, time_s: f64, images:
         }
     }
     prompt
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn references_from_rollouts() {
+        let f = |v: u8| Frame::new(1, 1, vec![v; 3]).unwrap();
+        let refs = ReferenceFrames::from_successful_rollouts(&[vec![f(1), f(2)], vec![], vec![f(3), f(4), f(5)]]);
+        assert_eq!(refs.success_video, vec![f(1), f(2)]);
+        assert_eq!(refs.goal_images, vec![f(2), f(5)]);
+        assert_eq!(ReferenceFrames::from_successful_rollouts(&[]), ReferenceFrames::default());
+    }
 }

@@ -206,8 +206,9 @@ fn the_caller_is_never_blocked_by_a_hanging_server() {
     // timeout_s = 10 s of the base config keeps the request hanging through the loop.
     let monitor = start_monitor(&server, "");
     let episode = begin(&monitor);
+    let frame = red_blue_frame();
     for step in 0..=2000 {
-        episode.frame(step, red_blue_frame()).unwrap();
+        episode.frame(step, frame.clone()).unwrap();
         episode.tick(step);
         let status = episode.status();
         if step >= 50 {
