@@ -76,6 +76,22 @@ pub struct EpisodeState {
     pub latest_frame: Option<LatestFrame>,
 }
 
+/// Who and what an episode is, from BEGIN.
+pub struct EpisodeSetup {
+    /// The episode id.
+    pub id: u64,
+    /// The client's node id.
+    pub client: u128,
+    /// Task name.
+    pub task: String,
+    /// Overlap geometry.
+    pub geometry: OverlapGeometry,
+    /// B.
+    pub batch: usize,
+    /// S.
+    pub scalar_count: usize,
+}
+
 /// What an episode is scored with, resolved at begin.
 pub struct EpisodeScoring {
     /// Kernel rules.
@@ -89,17 +105,9 @@ pub struct EpisodeScoring {
 }
 
 impl EpisodeState {
-    /// A fresh episode; allocates its STAC workspace for `batch` samples.
-    pub fn new(
-        id: u64,
-        client: u128,
-        task: String,
-        geometry: OverlapGeometry,
-        batch: usize,
-        scalar_count: usize,
-        scoring: EpisodeScoring,
-        recording: Option<Recording>,
-    ) -> Self {
+    /// A fresh episode; allocates its STAC workspace for `setup.batch` samples.
+    pub fn new(setup: EpisodeSetup, scoring: EpisodeScoring, recording: Option<Recording>) -> Self {
+        let EpisodeSetup { id, client, task, geometry, batch, scalar_count } = setup;
         Self {
             id,
             client,
@@ -209,13 +217,13 @@ impl EpisodeState {
             mask |= 1 << (detector::SCALAR_BASE + i);
         }
         let mut alarms = 0u32;
-        for slot in 0..MAX_DETECTORS {
+        for (slot, (score, value)) in self.scores.iter_mut().zip(values.iter()).enumerate() {
             if mask & (1 << slot) == 0 {
                 continue;
             }
-            self.scores[slot] += values[slot].max(0.0);
+            *score += value.max(0.0);
             if let Some(rule) = self.rule
-                && rule.alarm(self.scores[slot], self.thresholds[slot])
+                && rule.alarm(*score, self.thresholds[slot])
             {
                 alarms |= 1 << slot;
             }
@@ -290,7 +298,7 @@ impl EpisodeState {
 pub fn first_bad_value(payload: &[f32]) -> Option<usize> {
     // Branch-free scan first (vectorises); locate only when something is wrong.
     let all_ok = payload.iter().fold(true, |ok, v| ok & (v.abs() <= 1e15));
-    if all_ok { None } else { payload.iter().position(|v| !(v.abs() <= 1e15)) }
+    if all_ok { None } else { payload.iter().position(|v| v.is_nan() || v.abs() > 1e15) }
 }
 
 #[cfg(test)]

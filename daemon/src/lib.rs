@@ -2,14 +2,14 @@
 //! memory (protocol: [`sentinel_core::wire`], `docs/wire.md`); it computes STAC and the
 //! baselines on each query's batch in place, answers a verdict, and records episodes.
 //!
-//! - [`config`]: `sentineld.toml`.
-//! - [`ports`]: the iceoryx2 services.
-//! - [`server`]: the event loop and request handling.
-//! - [`episode_state`]: per-episode scoring state.
-//! - [`catalog`]: task settings and calibration thresholds.
-//! - [`recorder`]: recording episodes off the hot path.
-//! - [`liveness`]: noticing dead clients.
-//! - [`compute_stats`]: compute-time percentiles for `sentinel status`.
+//! - [`config`] reads `sentineld.toml`;
+//! - [`ports`] creates the iceoryx2 services;
+//! - [`server`] runs the event loop and handles requests;
+//! - [`episode_state`] holds the per-episode scoring state;
+//! - [`catalog`] resolves task settings and calibration thresholds;
+//! - [`recorder`] records episodes off the hot path;
+//! - [`liveness`] notices dead clients;
+//! - [`compute_stats`] keeps compute-time percentiles for `sentinel status`.
 
 pub mod catalog;
 pub mod compute_stats;

@@ -20,7 +20,7 @@ use sentinel_core::wire::{
 use crate::catalog::TaskCatalog;
 use crate::compute_stats::ComputeHistory;
 use crate::config::{DaemonConfig, WakeMode, optional_dir};
-use crate::episode_state::{CheckRefusal, CheckRequest, EpisodeScoring, EpisodeState, first_bad_value};
+use crate::episode_state::{CheckRefusal, CheckRequest, EpisodeScoring, EpisodeSetup, EpisodeState, first_bad_value};
 use crate::liveness::LivenessWatcher;
 use crate::ports::Ports;
 use crate::recorder::{Recorder, Recording};
@@ -142,16 +142,18 @@ impl Daemon {
         self.ports.node.id().value()
     }
 
-    /// Serves every pending control request, check and frame; returns how many.
+    /// Serves every pending control request, check and frame; returns how many. One request
+    /// per port per round, so a client sending checks back to back cannot starve the control
+    /// port or the frames.
     pub fn drain(&mut self) -> usize {
         let mut served = 0;
         loop {
             let mut round = 0;
-            while let Ok(Some(request)) = self.ports.control.receive() {
+            if let Ok(Some(request)) = self.ports.control.receive() {
                 self.handle_control(request);
                 round += 1;
             }
-            while let Ok(Some(request)) = self.ports.check.receive() {
+            if let Ok(Some(request)) = self.ports.check.receive() {
                 self.handle_check(request);
                 round += 1;
             }
@@ -359,7 +361,8 @@ impl Daemon {
             Recording::new(meta, b, expected, dir, self.config.recording.frames)
         });
         let uncalibrated = scoring.rule.is_none();
-        let state = EpisodeState::new(id, client, task.clone(), geometry, b, s, scoring, recording);
+        let setup = EpisodeSetup { id, client, task: task.clone(), geometry, batch: b, scalar_count: s };
+        let state = EpisodeState::new(setup, scoring, recording);
         self.episodes.insert(id, state);
         self.episodes_begun += 1;
         response.episode_id = id;
@@ -466,6 +469,11 @@ impl Daemon {
             drop(active);
         }
         self.notify_client(client_id);
+        tracing::trace!(
+            compute_us = verdict.compute_us,
+            total_us = start.elapsed().as_secs_f64() * 1e6,
+            "check served"
+        );
     }
 
     fn score_check(

@@ -128,11 +128,8 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     assert_eq!(rec.meta.description.as_deref(), Some("push the block"));
     assert_eq!(rec.meta.scalars, vec!["entropy".to_string()]);
     let frames = rec.frames.as_ref().expect("frames recorded");
-    // Frames are newest-wins: published back to back, some may be overwritten before the
-    // daemon drains them (see docs/wire.md); the newest always arrives, in order.
-    assert_eq!((frames.height, frames.width), (4, 5));
-    assert!(!frames.is_empty() && frames.steps.windows(2).all(|w| w[0] < w[1]), "steps {:?}", frames.steps);
-    assert_eq!(*frames.steps.last().unwrap(), 44);
+    assert_eq!((frames.len(), frames.height, frames.width), (queries, 4, 5), "steps {:?}", frames.steps);
+    assert_eq!(frames.steps, (0..queries as i64).map(|q| 4 * q).collect::<Vec<_>>());
     assert_eq!(frames.frame(frames.len() - 1), &[11u8; 60][..]);
 
     let options = ScoreOptions { settings: StacSettings::default(), mask: Some(vec![0, 2]), samples: None, seed: 0 };
@@ -147,15 +144,15 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     ];
     let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0);
     for (det, slot) in &slots {
-        for q in 0..queries {
-            let (online_v, offline_v) = (verdicts[q].values[*slot], scores.values[det][q]);
-            let (online_s, offline_s) = (verdicts[q].scores[*slot], scores.scores[det][q]);
+        for (q, verdict) in verdicts.iter().enumerate() {
+            let (online_v, offline_v) = (verdict.values[*slot], scores.values[det][q]);
+            let (online_s, offline_s) = (verdict.scores[*slot], scores.scores[det][q]);
             assert!(close(online_v, offline_v), "{det} q{q}: daemon {online_v} vs offline {offline_v}");
             assert!(close(online_s, offline_s), "{det} q{q}: daemon score {online_s} vs offline {offline_s}");
         }
     }
-    for q in 1..queries {
-        assert!(close(verdicts[q].mmd_gamma, scores.gamma[q]) && close(verdicts[q].kde_bandwidth, scores.bandwidth[q]));
+    for (q, v) in verdicts.iter().enumerate().skip(1) {
+        assert!(close(v.mmd_gamma, scores.gamma[q]) && close(v.kde_bandwidth, scores.bandwidth[q]));
     }
     // Alarms: conformal (>) on the calibrated detectors, combined alarm from stac_mmd only.
     let mut alarmed = 0;
