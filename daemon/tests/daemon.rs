@@ -500,3 +500,32 @@ fn bad_config_keys_are_named_at_start() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("limits.max_batch"));
 }
+
+#[test]
+fn busy_poll_mode_serves_checks() {
+    let daemon = DaemonProcess::start("busy", "wake = \"busy_poll\"\n");
+    let monitor = connect(&daemon.prefix);
+    let mut episode = monitor.begin(EpisodeSpec::new("busy", 6, 3, 8, 2)).unwrap();
+    for q in 0..5 {
+        let v = episode.check_slice(&test_batch(8, q, 8, 6, 2, None), None, &[]).unwrap();
+        assert_eq!(v.query_index, q as u64);
+    }
+    episode.end(Some(true)).unwrap();
+}
+
+#[test]
+fn idle_episodes_are_finalised_as_aborted() {
+    let daemon = DaemonProcess::start("idle", "idle_timeout_s = 0.3\n");
+    let monitor = connect(&daemon.prefix);
+    let mut episode = monitor.begin(EpisodeSpec::new("idle", 6, 3, 8, 2)).unwrap();
+    episode.check_slice(&test_batch(8, 0, 8, 6, 2, None), None, &[]).unwrap();
+    let mut dirs = Vec::new();
+    wait_until(Duration::from_secs(10), "the idle episode's recording", || {
+        dirs = recorded_episodes(&daemon.recordings(), "idle");
+        !dirs.is_empty()
+    });
+    let rec = Episode::load(&dirs[0]).unwrap();
+    assert!(rec.meta.aborted && rec.queries == 1);
+    let err = episode.check_slice(&test_batch(8, 1, 8, 6, 2, None), None, &[]).unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::EpisodeEnded), "{err}");
+}
