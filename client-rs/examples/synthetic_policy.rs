@@ -26,8 +26,7 @@ struct Args {
     /// Queries to send.
     #[arg(long, default_value_t = 100)]
     queries: usize,
-    /// Control rate; a query every k steps, so queries come at rate/k... here simply one
-    /// query per 1/rate seconds (the "10 Hz" loop of the benchmarks).
+    /// Queries per second: one check every 1/rate_hz seconds (the 10 Hz loop of the benchmarks).
     #[arg(long, default_value_t = 10.0)]
     rate_hz: f64,
     /// Send queries back to back instead of at `rate_hz`.

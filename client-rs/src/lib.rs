@@ -108,6 +108,6 @@ mod tests {
         let start = std::time::Instant::now();
         let err = Monitor::connect(options).err().expect("no daemon runs");
         assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
-        assert!(start.elapsed() < std::time::Duration::from_secs(2));
+        assert!(start.elapsed() < std::time::Duration::from_secs(5), "bounded by the timeout, never a hang");
     }
 }

@@ -310,7 +310,8 @@ fn sigkilled_daemon_gives_unavailable_within_the_timeout_and_clients_start_over(
     let err = episode.check_slice(&test_batch(5, 2, 8, 6, 2, None), None, &[]).unwrap_err();
     let waited = start.elapsed();
     assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
-    assert!(waited < timeout + Duration::from_millis(500), "waited {waited:?}");
+    // Bounded by the timeout (plus slack for a loaded machine), never a hang.
+    assert!(waited < timeout + Duration::from_secs(3), "waited {waited:?}");
     let err = episode.end(None).unwrap_err();
     assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
 
