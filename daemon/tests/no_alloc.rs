@@ -1,0 +1,164 @@
+//! The check path allocates nothing of its own: the daemon's event-loop body serves checks
+//! (validation, distances, baselines, verdict, keeping the previous request) under an
+//! allocation counter that attributes each allocation by its backtrace. Allocations inside
+//! iceoryx2 (an `Arc` per received request and per response in 0.10) and matrixmultiply
+//! (packing buffers per SGEMM call) are counted and reported, not ours to remove here.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, ServiceNames, Verdict, encode_text, op};
+use sentineld::config::DaemonConfig;
+use sentineld::server::{Daemon, SignalFlags};
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+    static FOREIGN: Cell<usize> = const { Cell::new(0) };
+    static OURS: std::cell::RefCell<Vec<String>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Attributes one allocation (with counting paused: the backtrace allocates).
+fn attribute() {
+    COUNTING.with(|c| c.set(false));
+    let bt = std::backtrace::Backtrace::force_capture().to_string();
+    let frames: Vec<&str> =
+        bt.lines().filter(|l| l.trim_start().chars().next().is_some_and(|c| c.is_ascii_digit())).collect();
+    // Frames up to the daemon's own code: is the allocating call inside a dependency?
+    let upto = frames.iter().position(|l| l.contains("sentineld::")).unwrap_or(frames.len());
+    if frames[..upto].iter().any(|l| l.contains("iceoryx2") || l.contains("matrixmultiply::")) {
+        FOREIGN.with(|f| f.set(f.get() + 1));
+    } else {
+        ALLOCATIONS.with(|a| a.set(a.get() + 1));
+        OURS.with(|o| o.borrow_mut().push(bt));
+    }
+    COUNTING.with(|c| c.set(true));
+}
+
+// SAFETY: forwards to the system allocator; only counts calls on the counting thread.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            attribute();
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            attribute();
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+/// Runs `f` counting allocations: `(result, ours, in dependencies)`.
+fn counted<T>(f: impl FnOnce() -> T) -> (T, usize, usize) {
+    ALLOCATIONS.with(|a| a.set(0));
+    FOREIGN.with(|a| a.set(0));
+    COUNTING.with(|c| c.set(true));
+    let out = f();
+    COUNTING.with(|c| c.set(false));
+    (out, ALLOCATIONS.with(Cell::get), FOREIGN.with(Cell::get))
+}
+
+#[test]
+fn serving_a_check_allocates_nothing_of_its_own() {
+    let prefix = format!("sentinel-test/noalloc-{}", std::process::id());
+    let config = DaemonConfig::parse(
+        &format!(
+            "[service]\nprefix = \"{prefix}\"\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n"
+        ),
+        "test",
+    )
+    .unwrap();
+    let (mut daemon, _wake) = Daemon::start(config, SignalFlags::default()).unwrap();
+
+    type Ipc = ipc_threadsafe::Service;
+    let names = ServiceNames::new(&prefix).unwrap();
+    let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>().unwrap();
+    let name = |n: String| ServiceName::new(&n).unwrap();
+    let control = node
+        .service_builder(&name(names.control()))
+        .request_response::<ControlRequest, ControlResponse>()
+        .open()
+        .unwrap()
+        .client_builder()
+        .create()
+        .unwrap();
+    let check = node
+        .service_builder(&name(names.check()))
+        .request_response::<[f32], Verdict>()
+        .request_user_header::<CheckHeader>()
+        .open()
+        .unwrap()
+        .client_builder()
+        .initial_max_slice_len(64 * 16 * 2)
+        .create()
+        .unwrap();
+    let wait = |f: &dyn Fn() -> bool| {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !f() {
+            assert!(Instant::now() < deadline, "no answer");
+        }
+    };
+
+    let (b, h, k, a) = (64usize, 16usize, 8usize, 2usize);
+    let mut begin = ControlRequest {
+        op: op::BEGIN,
+        horizon: h as u32,
+        exec_horizon: k as u32,
+        batch: b as u32,
+        action_dim: a as u32,
+        ..Default::default()
+    };
+    begin.set_node_id(node.id().value());
+    encode_text(&mut begin.task, "noalloc");
+    let pending = control.send_copy(begin).unwrap();
+    daemon.drain();
+    let mut episode_id = 0;
+    wait(&|| pending.has_response());
+    if let Some(r) = pending.receive().unwrap() {
+        assert_eq!(r.error, 0);
+        episode_id = r.episode_id;
+    }
+
+    let mut counts = Vec::new();
+    let mut foreign = Vec::new();
+    for q in 0..12u64 {
+        let mut request = check.loan_slice(b * h * a).unwrap();
+        *request.user_header_mut() = CheckHeader {
+            episode_id,
+            query_index: q,
+            batch: b as u32,
+            horizon: h as u32,
+            action_dim: a as u32,
+            ..Default::default()
+        };
+        for (i, v) in request.payload_mut().iter_mut().enumerate() {
+            *v = ((i as f32) * 0.37 + q as f32 * 0.05).sin();
+        }
+        let pending = request.send().unwrap();
+        let (served, allocations, in_dependencies) = counted(|| daemon.drain());
+        foreign.push(in_dependencies);
+        assert_eq!(served, 1);
+        wait(&|| pending.has_response());
+        let verdict = *pending.receive().unwrap().unwrap().payload();
+        assert_eq!((verdict.error, verdict.query_index), (0, q));
+        counts.push(allocations);
+    }
+    eprintln!("allocations per check inside iceoryx2 / matrixmultiply: {foreign:?}");
+    let first_ours = OURS.with(|o| o.borrow().first().cloned()).unwrap_or_default();
+    // The first check may set up state for the new client; afterwards nothing of ours.
+    assert!(counts[1..].iter().all(|&n| n == 0), "our allocations per check: {counts:?}\n{first_ours}");
+    daemon.shutdown();
+}
