@@ -111,7 +111,7 @@ pub struct RecordingConfig {
     pub tasks: Vec<String>,
     /// Record frames too.
     pub frames: bool,
-    /// Writer queue length.
+    /// Queued episodes above which the writer's backlog is logged.
     pub queue: usize,
 }
 

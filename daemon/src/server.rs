@@ -257,8 +257,13 @@ impl Daemon {
             decode_text(field).map(str::to_owned).map_err(|e| (error_code::BAD_REQUEST, format!("{name}: {e}")))
         };
         let task = text(&r.task, "task")?;
-        if task.is_empty() {
-            return Err((error_code::BAD_REQUEST, "empty task name".into()));
+        // The name becomes a file name (task settings, recordings): no separators, no dot files.
+        let plain = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+        if task.is_empty() || task.starts_with('.') || !task.chars().all(plain) {
+            return Err((
+                error_code::BAD_REQUEST,
+                format!("task name {task:?} must be [A-Za-z0-9_.-]+, not starting with '.'"),
+            ));
         }
         let description = text(&r.description, "description")?;
         let names_text = text(&r.scalar_names, "scalar_names")?;
@@ -383,6 +388,8 @@ impl Daemon {
     }
 
     fn end(&mut self, r: &ControlRequest, response: &mut ControlResponse) -> Result<(), CheckRefusal> {
+        // Frames published before the END belong to the episode.
+        self.drain_frames();
         if !self.episodes.contains_key(&r.episode_id) {
             return Err(self.episode_gone(r.episode_id));
         }

@@ -398,6 +398,13 @@ fn bad_input_gets_error_codes_and_the_daemon_keeps_serving() {
     assert_eq!(code(monitor.begin(EpisodeSpec::new("x", h, k, b, 9))), Some(ErrorCode::LimitExceeded));
     assert_eq!(code(monitor.begin(EpisodeSpec::new("pusht", 10, 5, b, 2))), Some(ErrorCode::DimsMismatch));
     assert!(matches!(monitor.begin(EpisodeSpec::new("x", 6, 6, b, a)), Err(ClientError::InvalidInput(_))));
+    for bad_name in ["../escape", "a/b", ".hidden", "sp ace"] {
+        assert_eq!(
+            code(monitor.begin(EpisodeSpec::new(bad_name, h, k, b, a))),
+            Some(ErrorCode::BadRequest),
+            "{bad_name}"
+        );
+    }
 
     // Wire-level refusals, from a raw client.
     let raw = RawClient::open(&daemon.prefix);
