@@ -39,30 +39,6 @@ pub(crate) fn exp_neg(x: f32) -> f32 {
 /// (see [`exp_neg`]); log-sum-exp then shifts by the row or column minimum.
 pub(crate) const SAFE_EXPONENT: f32 = 60.0;
 
-/// Turns one row of Gram entries into squared distances in place:
-/// `d[j] = max(ni + nj[j] - 2 g[j], 0)`. Returns the row's minimum.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn gram_row_to_sq_dist(g: &mut [f32], ni: f32, nj: &[f32]) -> f32 {
-    let nj = &nj[..g.len()];
-    let mut mins = [f32::INFINITY; LANES];
-    let mut gc = g.chunks_exact_mut(LANES);
-    let mut nc = nj.chunks_exact(LANES);
-    for (gch, nch) in (&mut gc).zip(&mut nc) {
-        for l in 0..LANES {
-            let d = (ni + nch[l] - 2.0 * gch[l]).max(0.0);
-            gch[l] = d;
-            mins[l] = mins[l].min(d);
-        }
-    }
-    let mut m = mins.iter().copied().fold(f32::INFINITY, f32::min);
-    for (gv, &nv) in gc.into_remainder().iter_mut().zip(nc.remainder()) {
-        let d = (ni + nv - 2.0 * *gv).max(0.0);
-        *gv = d;
-        m = m.min(d);
-    }
-    m
-}
-
 /// Elementwise `cols[j] = min(cols[j], d[j])`.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 pub(crate) fn min_into(cols: &mut [f32], d: &[f32]) {
@@ -115,37 +91,49 @@ pub(crate) fn shifted_exp_into_cols(d: &[f32], b: f32, shifts: &[f32], cols: &mu
     }
 }
 
-/// `out[i] += sum_j m[i, j] v[j]` for a row-major `n x n` float32 matrix and float64 vectors.
+/// `out = m v` for a row-major `n x n` float64 matrix.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn matvec_f32_f64(m: &[f32], stride: usize, rows: usize, cols: usize, v: &[f64], out: &mut [f64]) {
-    let v = &v[..cols];
-    for (i, o) in out[..rows].iter_mut().enumerate() {
-        let row = &m[i * stride..i * stride + cols];
-        let mut acc = [0.0f64; 8];
-        let mut rc = row.chunks_exact(8);
-        let mut vc = v.chunks_exact(8);
-        for (r, x) in (&mut rc).zip(&mut vc) {
-            for l in 0..8 {
-                acc[l] += r[l] as f64 * x[l];
-            }
-        }
-        let mut s: f64 = acc.iter().sum();
-        for (&r, &x) in rc.remainder().iter().zip(vc.remainder()) {
-            s += r as f64 * x;
-        }
-        *o += s;
+pub(crate) fn matvec_f64(m: &[f64], n: usize, v: &[f64], out: &mut [f64]) {
+    for (i, o) in out[..n].iter_mut().enumerate() {
+        *o = m[i * n..(i + 1) * n].iter().zip(&v[..n]).map(|(a, b)| a * b).sum();
     }
 }
 
-/// `out[j] += sum_i m[i, j] v[i]`: the transposed product, row by row (axpy form).
+/// `sum_i a[i] b[i]` of float32 vectors, accumulated in float64 lanes.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn matvec_t_f32_f64_acc(m: &[f32], stride: usize, rows: usize, cols: usize, v: &[f64], out: &mut [f64]) {
-    let out = &mut out[..cols];
-    for (i, &vi) in v[..rows].iter().enumerate() {
-        let row = &m[i * stride..i * stride + cols];
-        for (o, &r) in out.iter_mut().zip(row) {
-            *o += r as f64 * vi;
+pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut ac = a.chunks_exact(8);
+    let mut bc = b[..a.len()].chunks_exact(8);
+    for (x, y) in (&mut ac).zip(&mut bc) {
+        for l in 0..8 {
+            acc[l] += x[l] as f64 * y[l] as f64;
         }
+    }
+    let tail: f64 = ac.remainder().iter().zip(bc.remainder()).map(|(&x, &y)| x as f64 * y as f64).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `sum_i a[i] v[i]` of a float32 and a float64 vector.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn dot_f32_f64(a: &[f32], v: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut ac = a.chunks_exact(8);
+    let mut vc = v[..a.len()].chunks_exact(8);
+    for (x, y) in (&mut ac).zip(&mut vc) {
+        for l in 0..8 {
+            acc[l] += x[l] as f64 * y[l];
+        }
+    }
+    let tail: f64 = ac.remainder().iter().zip(vc.remainder()).map(|(&x, &y)| x as f64 * y).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `out[i] += a[i] * s`.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn axpy_f32_f64(a: &[f32], s: f64, out: &mut [f64]) {
+    for (o, &x) in out[..a.len()].iter_mut().zip(a) {
+        *o += x as f64 * s;
     }
 }
 
@@ -249,11 +237,20 @@ pub(crate) fn window_filter_scalar_for_tests(
     window_filter_scalar(values, lo, hi, out, counts);
 }
 
-/// Columns per register tile of [`sq_dist_tile`]: two AVX-512 registers per row.
+/// Columns per register tile of [`sq_dist_tile`] (two AVX-512 registers per row), and the
+/// width of the column panels of the transposed pack.
 pub(crate) const TILE_COLS: usize = 32;
 
+/// Index of sample `j`, coordinate `c`, in the panel-major transposed pack: samples come in
+/// panels of `TILE_COLS`, each panel `D x TILE_COLS` contiguous, so a tile streams through
+/// memory in order whatever `D` is.
+#[inline(always)]
+pub(crate) fn panel_index(d: usize, c: usize, j: usize) -> usize {
+    (j / TILE_COLS) * d * TILE_COLS + c * TILE_COLS + j % TILE_COLS
+}
+
 /// One register tile: rows `i0..i0 + R` of the packed `z` (`n x d`, row-major) against the
-/// columns `j0..j0 + TILE_COLS` of its transpose `zt` (`d x stride`); writes
+/// `TILE_COLS` samples of panel `j0 / TILE_COLS`; writes
 /// `max(n_i + n_j - 2 <z_i, z_j>, 0)` to `out[r * out_stride + c]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -261,20 +258,20 @@ fn sq_dist_tile<const R: usize>(
     z: &[f32],
     d: usize,
     i0: usize,
-    zt: &[f32],
-    stride: usize,
+    panels: &[f32],
     j0: usize,
     norms: &[f32],
     out: &mut [f32],
     out_stride: usize,
 ) {
+    let panel = &panels[j0 * d..(j0 + TILE_COLS) * d];
     let mut acc = [[0.0f32; TILE_COLS]; R];
     for c in 0..d {
-        let col = &zt[c * stride + j0..c * stride + j0 + TILE_COLS];
+        let col = &panel[c * TILE_COLS..(c + 1) * TILE_COLS];
         for (r, a) in acc.iter_mut().enumerate() {
             let x = z[(i0 + r) * d + c];
             for l in 0..TILE_COLS {
-                a[l] += x * col[l];
+                a[l] = x.mul_add(col[l], a[l]);
             }
         }
     }
@@ -283,15 +280,15 @@ fn sq_dist_tile<const R: usize>(
         let ni = norms[i0 + r];
         let o = &mut out[r * out_stride..r * out_stride + TILE_COLS];
         for l in 0..TILE_COLS {
-            o[l] = (ni + nj[l] - 2.0 * a[l]).max(0.0);
+            o[l] = (-2.0f32).mul_add(a[l], ni + nj[l]).max(0.0);
         }
     }
 }
 
-/// Squared distances of the rows `i0..i0 + rows` of `z` to the columns `j0..j1` of `zt`,
-/// through the norm expansion on centred data (accurate there) with register tiles, written
-/// to `out` (row stride `out_stride`, column `j` at `j - j0`). `j1 - j0` must be a multiple of
-/// `TILE_COLS` or the rest is done column by column.
+/// Squared distances of the rows `i0..i0 + rows` of `z` to the samples `j0..j1` of the
+/// panel-major pack (see [`panel_index`]), through the norm expansion on centred data
+/// (accurate there) with register tiles, written to `out` (row stride `out_stride`, sample `j`
+/// at column `j - j0`). `j0` must start a panel; the ragged end is done sample by sample.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn sq_dist_block(
@@ -299,33 +296,54 @@ pub(crate) fn sq_dist_block(
     d: usize,
     i0: usize,
     rows: usize,
-    zt: &[f32],
-    stride: usize,
+    panels: &[f32],
     j0: usize,
     j1: usize,
     norms: &[f32],
     out: &mut [f32],
     out_stride: usize,
 ) {
+    debug_assert_eq!(j0 % TILE_COLS, 0);
     let full = (j1 - j0) / TILE_COLS * TILE_COLS;
     let mut i = 0;
     while i + 4 <= rows {
         for j in (0..full).step_by(TILE_COLS) {
-            sq_dist_tile::<4>(z, d, i0 + i, zt, stride, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
+            sq_dist_tile::<4>(z, d, i0 + i, panels, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
         }
         i += 4;
     }
     while i < rows {
         for j in (0..full).step_by(TILE_COLS) {
-            sq_dist_tile::<1>(z, d, i0 + i, zt, stride, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
+            sq_dist_tile::<1>(z, d, i0 + i, panels, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
         }
         i += 1;
     }
     for r in 0..rows {
         let zi = &z[(i0 + r) * d..(i0 + r + 1) * d];
         for j in j0 + full..j1 {
-            let dot: f32 = (0..d).map(|c| zi[c] * zt[c * stride + j]).sum();
+            let dot: f32 = (0..d).map(|c| zi[c] * panels[panel_index(d, c, j)]).sum();
             out[r * out_stride + j - j0] = (norms[i0 + r] + norms[j] - 2.0 * dot).max(0.0);
+        }
+    }
+}
+
+/// The upper triangle of `Z^T Z` (`d x d`, float64) from the panel-major pack: each entry is a
+/// dot product of two coordinate rows, which are contiguous within every panel. Padding
+/// samples of the last panel must be zero.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn gram_of_coordinates(panels: &[f32], d: usize, n_panels: usize, cov: &mut [f64]) {
+    for c1 in 0..d {
+        for c2 in c1..d {
+            let mut acc = [0.0f32; TILE_COLS];
+            for p in 0..n_panels {
+                let base = p * d * TILE_COLS;
+                let r1 = &panels[base + c1 * TILE_COLS..base + (c1 + 1) * TILE_COLS];
+                let r2 = &panels[base + c2 * TILE_COLS..base + (c2 + 1) * TILE_COLS];
+                for l in 0..TILE_COLS {
+                    acc[l] = r1[l].mul_add(r2[l], acc[l]);
+                }
+            }
+            cov[c1 * d + c2] = acc.iter().map(|&v| v as f64).sum();
         }
     }
 }

@@ -3,11 +3,13 @@
 //! One [`StacWorkspace`] per episode (or per task shape) holds every buffer the computation
 //! needs, so a query allocates nothing. Per query it
 //! 1. packs the overlap of both batches (`prev[:, k..h, kept]`, `curr[:, 0..h-k, kept]`),
-//!    centred by the pooled mean, reading the batches in place (GEMM packs its operands
-//!    anyway; centring keeps float32 squared distances free of cancellation);
-//! 2. forms the three Gram blocks with one SGEMM each and turns them into the
-//!    squared-distance matrices `Dxx`, `Dyy`, `Dxy` shared by all three distances;
-//! 3. picks `gamma` and the KDE bandwidth (median by selection, `lambda_max` by Lanczos);
+//!    centred by the pooled mean, reading the batches in place where they lie (a GEMM packs
+//!    its operands the same way; centring keeps float32 squared distances free of
+//!    cancellation);
+//! 2. forms the squared-distance matrices `Dxx`, `Dyy` (upper triangles) and `Dxy` shared by
+//!    all three distances, with register-tiled dot products;
+//! 3. picks `gamma` and the KDE bandwidth (median by bracketed selection, `lambda_max` by
+//!    Lanczos on the smaller of the covariance and the Gram);
 //! 4. sums the kernels with a vectorised `exp` (MMD) and a log-sum-exp (KDE KL).
 //!
 //! The formulas are those of `method-facts.md`: biased MMD^2 with diagonals, forward KL

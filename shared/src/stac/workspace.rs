@@ -46,10 +46,6 @@ pub enum StacError {
 /// Largest magnitude accepted: squared distances of such values still fit in float32.
 const MAX_MAGNITUDE: f32 = 1e15;
 
-/// Up to this overlap dimension, squared distances are summed directly (exact, and cheaper
-/// than GEMM plus the norm expansion at this size); above it they come from SGEMM.
-const DIRECT_MAX_DIM: usize = 96;
-
 /// Every buffer one STAC evaluation needs, allocated once for a geometry and a maximum
 /// batch size, then reused: [`StacWorkspace::distances`] allocates nothing.
 #[derive(Debug, Clone)]
@@ -59,10 +55,10 @@ pub struct StacWorkspace {
     /// Packed, centred overlaps: rows `0..b1` prev, `b1..n` curr, `D` floats each.
     z: Vec<f32>,
     mean: Vec<f64>,
-    /// `n x n` (row stride n): Gram blocks, then squared distances, upper blocks only.
-    gram: Vec<f32>,
+    /// `n x n` (row stride n): the squared distances, upper blocks only.
+    sq_dist: Vec<f32>,
     /// `D x D` pooled covariance when `D <= n` (the cheaper Lanczos operator).
-    cov: Vec<f32>,
+    cov: Vec<f64>,
     norms: Vec<f32>,
     row_min: Vec<f32>,
     col_min: Vec<f32>,
@@ -71,7 +67,7 @@ pub struct StacWorkspace {
     own: Vec<f64>,
     cross_row: Vec<f64>,
     cross_col: Vec<f64>,
-    /// Transposed pack `D x n` for the direct distance kernel (small `D` only).
+    /// The same packs transposed into panels of `TILE_COLS` samples (see `kernels::panel_index`).
     zt: Vec<f32>,
     median: PairMedian,
     lanczos: LanczosBuffers,
@@ -107,7 +103,7 @@ impl StacWorkspace {
         Self {
             z: vec![0.0; n * d],
             mean: vec![0.0; d],
-            gram: vec![0.0; n * n],
+            sq_dist: vec![0.0; n * n],
             cov: vec![0.0; if d <= n { d * d } else { 0 }],
             norms: vec![0.0; n],
             row_min: vec![0.0; max_batch],
@@ -117,7 +113,7 @@ impl StacWorkspace {
             own: vec![0.0; n],
             cross_row: vec![0.0; max_batch],
             cross_col: vec![0.0; max_batch],
-            zt: vec![0.0; if d <= DIRECT_MAX_DIM { n * d } else { 0 }],
+            zt: vec![0.0; n.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS * d],
             median: PairMedian::new(n),
             lanczos: LanczosBuffers::new(lanczos_dim),
             geometry,
@@ -186,17 +182,9 @@ impl StacWorkspace {
         let (b1, b2) = (prev_rows.len(), curr_rows.len());
         let d = self.geometry.dim();
 
-        let direct = d <= DIRECT_MAX_DIM && d <= b1 + b2;
-        self.pack(prev, prev_rows, curr, curr_rows, direct)?;
-        if !direct {
-            self.gram_blocks(b1, b2);
-        }
+        self.pack(prev, prev_rows, curr, curr_rows)?;
+        self.squared_distances(b1, b2);
         let lambda = if settings.needs_max_eig() { self.pooled_lambda_max(b1, b2) } else { f64::NAN };
-        if direct {
-            self.direct_squared_distances(b1, b2);
-        } else {
-            self.squared_distances(b1, b2);
-        }
 
         let gamma = match settings.mmd_gamma {
             GammaRule::InverseDim => 1.0 / d as f64,
@@ -220,15 +208,14 @@ impl StacWorkspace {
         Ok(StacDistances { mmd, kl_forward, kl_reverse, gamma, bandwidth })
     }
 
-    /// Packs both overlaps into `z`, centred by their pooled mean, and checks every value.
-    /// With `transposed`, also writes the `D x n` transpose for the direct kernel.
+    /// Packs both overlaps into `z` (`n x D`) and its panel-major transpose `zt`, centred
+    /// by their pooled mean, and checks every value.
     fn pack(
         &mut self,
         prev: ChunkBatch<'_>,
         prev_rows: Rows<'_>,
         curr: ChunkBatch<'_>,
         curr_rows: Rows<'_>,
-        transposed: bool,
     ) -> Result<(), StacError> {
         let g = &self.geometry;
         let (steps, a, kept) = (g.overlap_steps(), g.action_dim(), g.kept());
@@ -266,13 +253,17 @@ impl StacWorkspace {
                         *o = (v as f64 - mu) as f32;
                     }
                 }
-                if transposed {
-                    let n = prev_rows.len() + curr_rows.len();
-                    for (c, &v) in dst.iter().enumerate() {
-                        self.zt[c * n + row] = v;
-                    }
+                for (c, &v) in dst.iter().enumerate() {
+                    self.zt[kernels::panel_index(d, c, row)] = v;
                 }
                 row += 1;
+            }
+        }
+        // The last panel's padding samples must read as zeros (covariance sums over panels).
+        let n = prev_rows.len() + curr_rows.len();
+        for j in n..n.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS {
+            for c in 0..d {
+                self.zt[kernels::panel_index(d, c, j)] = 0.0;
             }
         }
         if ok {
@@ -295,152 +286,60 @@ impl StacWorkspace {
         unreachable!("a bad value was seen while packing")
     }
 
-    /// `Gxx`, `Gxy`, `Gyy` into the upper blocks of `gram`, one SGEMM each, and the norms.
-    fn gram_blocks(&mut self, b1: usize, b2: usize) {
-        let n = b1 + b2;
-        let d = self.geometry.dim();
-        let (zx, zy) = self.z[..n * d].split_at(b1 * d);
-        let g = &mut self.gram[..n * n];
-        let d_i = d as isize;
-        let n_i = n as isize;
-        // SAFETY: every pointer/stride pair stays inside its slice: zx is b1 x d, zy is b2 x d
-        // (row stride d); each output block of g (row stride n) lies within its n x n extent.
-        unsafe {
-            matrixmultiply::sgemm(
-                b1,
-                d,
-                b1,
-                1.0,
-                zx.as_ptr(),
-                d_i,
-                1,
-                zx.as_ptr(),
-                1,
-                d_i,
-                0.0,
-                g.as_mut_ptr(),
-                n_i,
-                1,
-            );
-            matrixmultiply::sgemm(
-                b1,
-                d,
-                b2,
-                1.0,
-                zx.as_ptr(),
-                d_i,
-                1,
-                zy.as_ptr(),
-                1,
-                d_i,
-                0.0,
-                g.as_mut_ptr().add(b1),
-                n_i,
-                1,
-            );
-            matrixmultiply::sgemm(
-                b2,
-                d,
-                b2,
-                1.0,
-                zy.as_ptr(),
-                d_i,
-                1,
-                zy.as_ptr(),
-                1,
-                d_i,
-                0.0,
-                g.as_mut_ptr().add(b1 * n + b1),
-                n_i,
-                1,
-            );
-        }
-        for i in 0..n {
-            self.norms[i] = g[i * n + i];
-        }
-    }
-
     /// `lambda_max` of the pooled covariance (ddof = 1), through whichever of the `D x D`
-    /// covariance and the `n x n` Gram is smaller (they share their nonzero spectrum).
+    /// covariance and the `n x n` Gram is smaller (they share their nonzero spectrum). The
+    /// Gram is read off the squared distances: on centred data `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`.
     fn pooled_lambda_max(&mut self, b1: usize, b2: usize) -> f64 {
         let n = b1 + b2;
         let d = self.geometry.dim();
         let scale = 1.0 / (n as f64 - 1.0).max(1.0);
         if d <= n {
-            let z = &self.z[..n * d];
             let cov = &mut self.cov[..d * d];
-            let d_i = d as isize;
-            // SAFETY: z is n x d (row stride d), read transposed; cov is d x d.
-            unsafe {
-                matrixmultiply::sgemm(
-                    d,
-                    n,
-                    d,
-                    scale as f32,
-                    z.as_ptr(),
-                    1,
-                    d_i,
-                    z.as_ptr(),
-                    d_i,
-                    1,
-                    0.0,
-                    cov.as_mut_ptr(),
-                    d_i,
-                    1,
-                );
+            kernels::gram_of_coordinates(&self.zt, d, n.div_ceil(kernels::TILE_COLS), cov);
+            for c1 in 0..d {
+                for c2 in c1..d {
+                    let v = cov[c1 * d + c2] * scale;
+                    cov[c1 * d + c2] = v;
+                    cov[c2 * d + c1] = v;
+                }
             }
             lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
         } else {
-            let op = GramOperator { g: &self.gram[..n * n], n, b1, scale };
+            let op = GramFromDistances { d: &self.sq_dist[..n * n], norms: &self.norms[..n], n, scale };
             lambda_max(&op, &mut self.lanczos)
         }
     }
 
-    /// Gram blocks to squared distances in place; row minima of `Dxy` and column minima.
+    /// The squared-distance blocks `Dxx`, `Dyy` (upper triangles) and `Dxy` of `sq_dist`, from
+    /// register-tiled dot products of the packs and the norm expansion (accurate on centred
+    /// data), with the row and column minima of `Dxy`. No library SGEMM: it allocates its
+    /// packing buffers per call, and at these shapes its overheads dominate.
     fn squared_distances(&mut self, b1: usize, b2: usize) {
         let n = b1 + b2;
-        let g = &mut self.gram;
-        let norms = &self.norms[..n];
-        for i in 0..n {
-            let end = if i < b1 { b1 } else { n };
-            kernels::gram_row_to_sq_dist(&mut g[i * n + i + 1..i * n + end], norms[i], &norms[i + 1..end]);
-            g[i * n + i] = 0.0;
-        }
-        let col_min = &mut self.col_min[..b2];
-        col_min.fill(f32::INFINITY);
-        for i in 0..b1 {
-            let row = &mut g[i * n + b1..i * n + n];
-            self.row_min[i] = kernels::gram_row_to_sq_dist(row, norms[i], &norms[b1..n]);
-            kernels::min_into(col_min, row);
-        }
-    }
-
-    /// The same matrices as [`Self::squared_distances`] from register-tiled dot products
-    /// of the packs (no SGEMM: at small `D` its overheads dominate). Tiles that start left
-    /// of the diagonal spill into the unused lower triangle; the diagonal is reset to 0.
-    fn direct_squared_distances(&mut self, b1: usize, b2: usize) {
-        let n = b1 + b2;
         let d = self.geometry.dim();
-        let (z, zt) = (&self.z[..n * d], &self.zt[..n * d]);
+        let (z, zt) = (&self.z[..n * d], &self.zt[..]);
         for i in 0..n {
-            self.norms[i] = z[i * d..(i + 1) * d].iter().map(|v| v * v).sum();
+            self.norms[i] = kernels::dot_f32(&z[i * d..(i + 1) * d], &z[i * d..(i + 1) * d]) as f32;
         }
-        let g = &mut self.gram[..n * n];
+        let g = &mut self.sq_dist[..n * n];
         const ROWS: usize = 4;
-        const TILE: usize = kernels::TILE_COLS;
+        let panel_start = |j: usize| j / kernels::TILE_COLS * kernels::TILE_COLS;
+        // Dxy first: its first tile may start left of b1, in Dxx's columns, which come next.
+        let j0 = panel_start(b1);
+        kernels::sq_dist_block(z, d, 0, b1, zt, j0, n, &self.norms, &mut g[j0..], n);
         for (start, end) in [(0, b1), (b1, n)] {
             let mut i = start;
             while i < end {
                 let rows = ROWS.min(end - i);
-                // Start on a tile boundary of the block so only its last tile is ragged.
-                let j0 = start + (i + 1 - start) / TILE * TILE;
+                // Tiles start on panels, so a block's first tile may reach left of the
+                // diagonal into the lower triangle, which nothing reads.
+                let j0 = panel_start(i + 1);
                 if i + 1 < end {
-                    kernels::sq_dist_block(z, d, i, rows, zt, n, j0, end, &self.norms, &mut g[i * n + j0..], n);
+                    kernels::sq_dist_block(z, d, i, rows, zt, j0, end, &self.norms, &mut g[i * n + j0..], n);
                 }
                 i += rows;
             }
         }
-        kernels::sq_dist_block(z, d, 0, b1, zt, n, b1, n, &self.norms, &mut g[b1..], n);
         for i in 0..n {
             g[i * n + i] = 0.0;
         }
@@ -456,7 +355,7 @@ impl StacWorkspace {
     /// numpy's median of the pooled nonzero squared pairwise distances (each pair once).
     fn median_pooled_distance(&mut self, b1: usize, b2: usize) -> Option<f64> {
         let n = b1 + b2;
-        let g = &self.gram;
+        let g = &self.sq_dist;
         // Row i past the diagonal: Dxx then Dxy for a prev row, Dyy for a curr row.
         self.median.median(n, |i| &g[i * n + i + 1..i * n + n])
     }
@@ -464,7 +363,7 @@ impl StacWorkspace {
     /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
     fn kernel_sums(&mut self, b1: usize, b2: usize, a: f32, s: f32) -> (f64, f64, f64) {
         let n = b1 + b2;
-        let g = &self.gram;
+        let g = &self.sq_dist;
         let own = &mut self.own[..n];
         own.fill(1.0);
         let cols = &mut self.col_acc[..n];
@@ -519,9 +418,9 @@ impl StacWorkspace {
     }
 }
 
-/// A dense row-major float32 symmetric matrix.
+/// A dense row-major float64 symmetric matrix.
 struct DenseOperator<'a> {
-    m: &'a [f32],
+    m: &'a [f64],
     n: usize,
 }
 
@@ -530,33 +429,38 @@ impl SymmetricOperator for DenseOperator<'_> {
         self.n
     }
     fn apply(&self, v: &[f64], out: &mut [f64]) {
-        out[..self.n].fill(0.0);
-        kernels::matvec_f32_f64(self.m, self.n, self.n, self.n, v, out);
+        kernels::matvec_f64(self.m, self.n, v, out);
     }
 }
 
-/// The pooled Gram `[[Gxx, Gxy], [Gxy^T, Gyy]] * scale` from its upper blocks.
-struct GramOperator<'a> {
-    g: &'a [f32],
+/// The pooled Gram of the centred packs, `scale * G` with `G_ij = (n_i + n_j - d_ij) / 2`,
+/// from the upper triangle of the squared distances (row `i` holds `d_ij` for `j > i`).
+struct GramFromDistances<'a> {
+    d: &'a [f32],
+    norms: &'a [f32],
     n: usize,
-    b1: usize,
     scale: f64,
 }
 
-impl SymmetricOperator for GramOperator<'_> {
+impl SymmetricOperator for GramFromDistances<'_> {
     fn dim(&self) -> usize {
         self.n
     }
     fn apply(&self, v: &[f64], out: &mut [f64]) {
-        let (n, b1) = (self.n, self.b1);
-        let b2 = n - b1;
-        out[..n].fill(0.0);
-        let (vx, vy) = v[..n].split_at(b1);
-        let (ox, oy) = out[..n].split_at_mut(b1);
-        kernels::matvec_f32_f64(self.g, n, b1, b1, vx, ox);
-        kernels::matvec_f32_f64(&self.g[b1..], n, b1, b2, vy, ox);
-        kernels::matvec_f32_f64(&self.g[b1 * n + b1..], n, b2, b2, vy, oy);
-        kernels::matvec_t_f32_f64_acc(&self.g[b1..], n, b1, b2, vx, oy);
-        out[..n].iter_mut().for_each(|o| *o *= self.scale);
+        let n = self.n;
+        let (v, out) = (&v[..n], &mut out[..n]);
+        let sum_v: f64 = v.iter().sum();
+        let norms_v: f64 = self.norms.iter().zip(v).map(|(&a, &b)| a as f64 * b).sum();
+        // D v from the upper triangle: row i contributes a dot to out_i and an axpy to out_j.
+        out.fill(0.0);
+        for i in 0..n {
+            let row = &self.d[i * n + i + 1..i * n + n];
+            let (dot, rest) = (kernels::dot_f32_f64(row, &v[i + 1..]), &mut out[i + 1..]);
+            kernels::axpy_f32_f64(row, v[i], rest);
+            out[i] += dot;
+        }
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = 0.5 * self.scale * (self.norms[i] as f64 * sum_v + norms_v - *o);
+        }
     }
 }
