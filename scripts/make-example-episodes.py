@@ -70,7 +70,8 @@ class Policy:
 
     def jump(self, scale):
         self.offset += self.rng.normal(0.0, scale, size=self.offset.shape)
-        self.weights = self.rng.dirichlet(np.full(self.modes, 1.0))
+        if self.rng.random() < 0.3:
+            self.weights = self.rng.dirichlet(np.full(self.modes, 2.0))
 
 
 def episode(rng, task_name, success, samples):
@@ -81,20 +82,23 @@ def episode(rng, task_name, success, samples):
     policy = Policy(rng, task, modes=int(rng.integers(2, 4)))
     if success:
         queries = int(rng.integers(max_queries // 2, max_queries + 1))
-        onset, severity = None, 0.0
+        onset, severity, kind = None, 0.0, None
     else:
         queries = max_queries  # failures run into the time limit
         onset = int(rng.integers(max_queries // 4, max_queries // 2))
-        severity = float(rng.lognormal(math.log(0.25), 0.6))
+        # Most failures are erratic (the policy hops between plans); some are consistent but
+        # make no progress, which only a task-progress monitor (the VLM) could catch.
+        kind = "erratic" if rng.random() < 0.8 else "stalled"
+        severity = float(rng.lognormal(math.log(0.03), 0.9)) if kind == "erratic" else 0.0
     actions, executed, loss = [], [], []
     for q in range(queries):
-        if onset is not None and q >= onset:
-            policy.jump(severity * (1 + (q - onset) / 4))
+        if severity > 0 and q >= onset:
+            policy.jump(severity * (1 + (q - onset) / 8))
         step = q * k
         actions.append(policy.sample(step, samples))
         executed.append(policy.sample(step, 1)[0])  # a separate sample, not one of the B
-        drift = 0.0 if onset is None or q < onset else 0.02 * severity * (q - onset)
-        loss.append(abs(rng.normal(0.05 + drift, 0.01)))
+        drift = 0.0 if onset is None or q < onset else 0.5 * severity
+        loss.append(abs(rng.normal(0.05 + drift, 0.02)))
     meta = {
         "format": "sentinel.episode.v1",
         "task": task_name,
@@ -107,7 +111,7 @@ def episode(rng, task_name, success, samples):
         "time_limit_s": task["time_limit_s"],
         "scalars": ["ddpm_loss"],
         "aborted": False,
-        "generator": {"script": "make-example-episodes.py", "failure_onset_query": onset},
+        "generator": {"script": "make-example-episodes.py", "failure_onset_query": onset, "failure_kind": kind},
     }
     return meta, np.stack(actions), np.stack(executed), np.asarray(loss, dtype=np.float32)[:, None]
 

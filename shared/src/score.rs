@@ -360,6 +360,22 @@ mod tests {
         assert_eq!(s.value(), 0.0);
     }
 
+    proptest::proptest! {
+        #[test]
+        fn cumulative_score_is_the_clamped_running_sum(values in proptest::collection::vec(-10.0f64..10.0, 0..64)) {
+            let mut s = CumulativeScore::new();
+            let mut last = 0.0;
+            let mut sum = 0.0;
+            for &v in &values {
+                let now = s.add(v);
+                sum += v.max(0.0);
+                proptest::prop_assert!(now >= last);
+                proptest::prop_assert!((now - sum).abs() <= 1e-9 * sum.max(1.0));
+                last = now;
+            }
+        }
+    }
+
     fn episode(q: usize, b: usize) -> Episode {
         let meta = EpisodeMeta::new("t", 4, 2, 2, 10.0);
         let actions = (0..q * b * 8).map(|i| ((i * 7919) % 101) as f32 / 10.0).collect();

@@ -143,19 +143,19 @@ pub fn run(args: Args) -> Result<ExitCode> {
             format!("numpy linear quantile at {}, alarm when score >= threshold", 1.0 - args.delta)
         }
     };
-    println!(
+    outln!(
         "calibrated {} on {m} successful episodes ({} skipped: failed, unlabelled or aborted), delta = {}",
         file.task,
         skipped.len(),
         args.delta
     );
-    println!("{rule}");
-    println!("settings: {}\n", setup.describe());
-    print!("{}", table.render());
+    outln!("{rule}");
+    outln!("settings: {}\n", setup.describe());
+    out!("{}", table.render());
     if let Some(msg) = too_few {
-        println!("\nWARNING: {msg}");
+        outln!("\nWARNING: {msg}");
     }
-    println!("\nwrote {}", args.out.display());
+    outln!("\nwrote {}", args.out.display());
     if args.strict && !failures.is_empty() {
         bail!("{} input(s) could not be processed (--strict)", failures.len());
     }

@@ -80,7 +80,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
 
     let json_out = to_json(&args, &calibration, &scored, &results, &failures, skipped.len());
     match args.json.as_deref() {
-        Some(p) if p.as_os_str() == "-" => println!("{}", serde_json::to_string_pretty(&json_out)?),
+        Some(p) if p.as_os_str() == "-" => outln!("{}", serde_json::to_string_pretty(&json_out)?),
         other => {
             if let Some(p) = other {
                 std::fs::write(p, serde_json::to_string_pretty(&json_out)? + "\n")
@@ -90,15 +90,18 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 scored.iter().filter(|s| s.meta.success == Some(true)).count(),
                 scored.iter().filter(|s| s.meta.success == Some(false)).count(),
             );
-            println!(
+            outln!(
                 "evaluated {} episodes ({succ} successful, {fail} failed; {} unlabelled skipped) against {}",
                 scored.len(),
                 skipped.len(),
                 args.calibration.display()
             );
-            println!(
+            outln!(
                 "calibration: task {}, {} rule, delta = {}, {} episodes; * = the task's alarm\n",
-                calibration.task, calibration.quantile, calibration.delta, calibration.episodes
+                calibration.task,
+                calibration.quantile,
+                calibration.delta,
+                calibration.episodes
             );
             let mut t = Table::new([
                 "detector",
@@ -131,9 +134,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
                     num(m.detection_time_s),
                 ]);
             }
-            print!("{}", t.render());
+            out!("{}", t.render());
             if let Some(p) = other {
-                println!("\nwrote {}", p.display());
+                outln!("\nwrote {}", p.display());
             }
         }
     }

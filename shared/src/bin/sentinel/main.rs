@@ -4,6 +4,16 @@
 //! - `sentinel calibrate EPISODES... --out FILE` writes alarm thresholds from successful episodes;
 //! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots).
 
+/// `println!` for results: a closed stdout (`sentinel ... | head`) ends the program quietly.
+macro_rules! outln {
+    ($($t:tt)*) => { $crate::write_stdout(format_args!($($t)*), true) };
+}
+
+/// `print!` for results, like [`outln!`].
+macro_rules! out {
+    ($($t:tt)*) => { $crate::write_stdout(format_args!($($t)*), false) };
+}
+
 mod batch;
 mod calibrate;
 mod evaluate;
@@ -31,6 +41,20 @@ enum Command {
     Calibrate(calibrate::Args),
     /// Evaluate detectors on labelled episodes against a calibration file.
     Evaluate(evaluate::Args),
+}
+
+/// Writes to stdout; exits with success when the reader has gone (broken pipe).
+fn write_stdout(args: std::fmt::Arguments<'_>, newline: bool) {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    let result = stdout.write_fmt(args).and_then(|()| if newline { stdout.write_all(b"\n") } else { Ok(()) });
+    if let Err(e) = result {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        eprintln!("error: writing to stdout: {e}");
+        std::process::exit(1);
+    }
 }
 
 fn main() -> std::process::ExitCode {

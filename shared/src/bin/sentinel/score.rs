@@ -62,7 +62,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 "curr": rows.iter().map(|r| &r.1).collect::<Vec<_>>(),
             });
         }
-        println!("{}", serde_json::to_string(&out)?);
+        outln!("{}", serde_json::to_string(&out)?);
         return Ok(ExitCode::SUCCESS);
     }
 
@@ -71,7 +71,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         Some(false) => "failure",
         None => "unlabelled",
     };
-    println!(
+    outln!(
         "{}: task {}, {} queries x {} samples, h = {}, k = {}, |A| = {}, {} Hz, {success}",
         args.episode.display(),
         meta.task,
@@ -82,7 +82,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
         meta.action_dim,
         meta.rate_hz
     );
-    println!("settings: {}\n", setup.describe());
+    outln!("settings: {}\n", setup.describe());
     let mut t = Table::new([
         "query",
         "step",
@@ -114,12 +114,12 @@ pub fn run(args: Args) -> Result<ExitCode> {
             num(Some(scores.bandwidth[q])),
         ]);
     }
-    print!("{}", t.render());
-    println!("\nterminal cumulative scores:");
+    out!("{}", t.render());
+    outln!("\nterminal cumulative scores:");
     let mut t = Table::new(["detector", "score"]);
     for d in scores.scores.keys() {
         t.row(vec![d.to_string(), num(scores.terminal(d))]);
     }
-    print!("{}", t.render());
+    out!("{}", t.render());
     Ok(ExitCode::SUCCESS)
 }
