@@ -18,6 +18,14 @@ pub struct Failure {
     pub error: String,
 }
 
+impl Failure {
+    /// `path: error`, without repeating the path when the error already starts with it.
+    pub fn describe(&self) -> String {
+        let path = self.path.display().to_string();
+        if self.error.starts_with(&path) { self.error.clone() } else { format!("{path}: {}", self.error) }
+    }
+}
+
 /// A scored episode.
 pub struct Scored {
     /// The episode directory.
@@ -124,10 +132,7 @@ pub fn score_all(
         match result {
             Ok(Ok(s)) => scored.push(s),
             Ok(Err(reason)) => skipped.push((path.clone(), reason)),
-            Err(error) => {
-                bar.suspend(|| eprintln!("error: {}: {error}", path.display()));
-                failures.push(Failure { path: path.clone(), error });
-            }
+            Err(error) => failures.push(Failure { path: path.clone(), error }),
         }
         bar.inc(1);
     }
@@ -142,6 +147,6 @@ pub fn report_failures(failures: &[Failure], processed: usize) {
     }
     eprintln!("{} input(s) could not be processed ({processed} processed):", failures.len());
     for f in failures {
-        eprintln!("  {}: {}", f.path.display(), f.error);
+        eprintln!("  {}", f.describe());
     }
 }
