@@ -73,6 +73,15 @@ CASES = {
                               ["scalars.npy", "shape", "names 1"]),
     "frames without steps": (lambda ep: np.save(ep / "frames.npy", np.zeros((2, 4, 4, 3), np.uint8)),
                              ["frame_steps.npy", "missing"]),
+    "frames as float": (lambda ep: (np.save(ep / "frames.npy", np.zeros((2, 4, 4, 3), np.float32)),
+                                    np.save(ep / "frame_steps.npy", np.array([0, 2]))),
+                        ["frames.npy", "dtype", "uint8"]),
+    "frames not RGB": (lambda ep: (np.save(ep / "frames.npy", np.zeros((2, 4, 4), np.uint8)),
+                                   np.save(ep / "frame_steps.npy", np.array([0, 2]))),
+                       ["frames.npy", "shape"]),
+    "frame steps int32": (lambda ep: (np.save(ep / "frames.npy", np.zeros((2, 4, 4, 3), np.uint8)),
+                                      np.save(ep / "frame_steps.npy", np.array([0, 2], np.int32))),
+                          ["frame_steps.npy", "dtype", "int64"]),
 }
 
 
@@ -153,3 +162,26 @@ def test_bad_calibration_file_names_the_key(tmp_path):
     out.write_text(text.replace("[thresholds]", "[thresholds]\nstac_mdd = 1.0"))
     res = run("evaluate", "--calibration", out, ep, check=False)
     assert res.returncode != 0 and "stac_mdd" in res.stderr
+
+
+def test_any_numpy_layout_reads_the_same(tmp_path):
+    """Fortran-order and big-endian arrays, and frames, load to the same episode."""
+    ep = good(tmp_path / "c")
+    want = run("score", ep, "--json").stdout
+    actions = np.load(ep / "actions.npy")
+    executed = np.load(ep / "executed.npy")
+    fortran = good(tmp_path / "f")
+    np.save(fortran / "actions.npy", np.asfortranarray(actions))
+    np.save(fortran / "executed.npy", np.asfortranarray(executed))
+    header = (fortran / "actions.npy").read_bytes()[:128]
+    assert b"'fortran_order': True" in header
+    big = good(tmp_path / "b")
+    np.save(big / "actions.npy", actions.astype(">f4"))
+    np.save(big / "executed.npy", executed.astype(">f4"))
+    np.save(big / "frames.npy", np.full((3, 8, 6, 3), 7, np.uint8))
+    np.save(big / "frame_steps.npy", np.array([0, 2, 4], np.int64))
+    for other in (fortran, big):
+        got = json.loads(run("score", other, "--json").stdout)
+        expected = json.loads(want)
+        got.pop("episode"), expected.pop("episode")
+        assert got == expected, other

@@ -166,9 +166,8 @@ fn evaluate(calibration: &CalibrationFile, scored: &[Scored]) -> Vec<DetectorRes
         let mut outcomes = Vec::new();
         let mut first = Vec::new();
         for s in scored {
-            let Some(success) = s.meta.success else { continue };
-            let Some(_) = s.scores.scores.get(&detector) else {
-                first.push(None);
+            let (Some(success), true) = (s.meta.success, s.scores.scores.contains_key(&detector)) else {
+                first.push(None); // keeps `first` aligned with `scored`
                 continue;
             };
             let q = s.scores.first_alarm(&detector, |v| calibration.quantile.alarm(v, threshold));
