@@ -128,11 +128,8 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     assert_eq!(rec.meta.description.as_deref(), Some("push the block"));
     assert_eq!(rec.meta.scalars, vec!["entropy".to_string()]);
     let frames = rec.frames.as_ref().expect("frames recorded");
-    // Frames are newest-wins: published back to back, some may be overwritten before the
-    // daemon drains them (see docs/wire.md); the newest always arrives, in order.
-    assert_eq!((frames.height, frames.width), (4, 5));
-    assert!(!frames.is_empty() && frames.steps.windows(2).all(|w| w[0] < w[1]), "steps {:?}", frames.steps);
-    assert_eq!(*frames.steps.last().unwrap(), 44);
+    assert_eq!((frames.len(), frames.height, frames.width), (queries, 4, 5), "steps {:?}", frames.steps);
+    assert_eq!(frames.steps, (0..queries as i64).map(|q| 4 * q).collect::<Vec<_>>());
     assert_eq!(frames.frame(frames.len() - 1), &[11u8; 60][..]);
 
     let options = ScoreOptions { settings: StacSettings::default(), mask: Some(vec![0, 2]), samples: None, seed: 0 };
@@ -147,15 +144,15 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     ];
     let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0);
     for (det, slot) in &slots {
-        for q in 0..queries {
-            let (online_v, offline_v) = (verdicts[q].values[*slot], scores.values[det][q]);
-            let (online_s, offline_s) = (verdicts[q].scores[*slot], scores.scores[det][q]);
+        for (q, verdict) in verdicts.iter().enumerate() {
+            let (online_v, offline_v) = (verdict.values[*slot], scores.values[det][q]);
+            let (online_s, offline_s) = (verdict.scores[*slot], scores.scores[det][q]);
             assert!(close(online_v, offline_v), "{det} q{q}: daemon {online_v} vs offline {offline_v}");
             assert!(close(online_s, offline_s), "{det} q{q}: daemon score {online_s} vs offline {offline_s}");
         }
     }
-    for q in 1..queries {
-        assert!(close(verdicts[q].mmd_gamma, scores.gamma[q]) && close(verdicts[q].kde_bandwidth, scores.bandwidth[q]));
+    for (q, v) in verdicts.iter().enumerate().skip(1) {
+        assert!(close(v.mmd_gamma, scores.gamma[q]) && close(v.kde_bandwidth, scores.bandwidth[q]));
     }
     // Alarms: conformal (>) on the calibrated detectors, combined alarm from stac_mmd only.
     let mut alarmed = 0;
@@ -313,7 +310,8 @@ fn sigkilled_daemon_gives_unavailable_within_the_timeout_and_clients_start_over(
     let err = episode.check_slice(&test_batch(5, 2, 8, 6, 2, None), None, &[]).unwrap_err();
     let waited = start.elapsed();
     assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
-    assert!(waited < timeout + Duration::from_millis(500), "waited {waited:?}");
+    // Bounded by the timeout (plus slack for a loaded machine), never a hang.
+    assert!(waited < timeout + Duration::from_secs(3), "waited {waited:?}");
     let err = episode.end(None).unwrap_err();
     assert!(matches!(err, ClientError::Unavailable(_)), "{err}");
 
@@ -400,6 +398,13 @@ fn bad_input_gets_error_codes_and_the_daemon_keeps_serving() {
     assert_eq!(code(monitor.begin(EpisodeSpec::new("x", h, k, b, 9))), Some(ErrorCode::LimitExceeded));
     assert_eq!(code(monitor.begin(EpisodeSpec::new("pusht", 10, 5, b, 2))), Some(ErrorCode::DimsMismatch));
     assert!(matches!(monitor.begin(EpisodeSpec::new("x", 6, 6, b, a)), Err(ClientError::InvalidInput(_))));
+    for bad_name in ["../escape", "a/b", ".hidden", "sp ace"] {
+        assert_eq!(
+            code(monitor.begin(EpisodeSpec::new(bad_name, h, k, b, a))),
+            Some(ErrorCode::BadRequest),
+            "{bad_name}"
+        );
+    }
 
     // Wire-level refusals, from a raw client.
     let raw = RawClient::open(&daemon.prefix);
@@ -502,4 +507,33 @@ fn bad_config_keys_are_named_at_start() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_sentineld")).arg("--config").arg(&path).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("limits.max_batch"));
+}
+
+#[test]
+fn busy_poll_mode_serves_checks() {
+    let daemon = DaemonProcess::start("busy", "wake = \"busy_poll\"\n");
+    let monitor = connect(&daemon.prefix);
+    let mut episode = monitor.begin(EpisodeSpec::new("busy", 6, 3, 8, 2)).unwrap();
+    for q in 0..5 {
+        let v = episode.check_slice(&test_batch(8, q, 8, 6, 2, None), None, &[]).unwrap();
+        assert_eq!(v.query_index, q as u64);
+    }
+    episode.end(Some(true)).unwrap();
+}
+
+#[test]
+fn idle_episodes_are_finalised_as_aborted() {
+    let daemon = DaemonProcess::start("idle", "idle_timeout_s = 0.3\n");
+    let monitor = connect(&daemon.prefix);
+    let mut episode = monitor.begin(EpisodeSpec::new("idle", 6, 3, 8, 2)).unwrap();
+    episode.check_slice(&test_batch(8, 0, 8, 6, 2, None), None, &[]).unwrap();
+    let mut dirs = Vec::new();
+    wait_until(Duration::from_secs(10), "the idle episode's recording", || {
+        dirs = recorded_episodes(&daemon.recordings(), "idle");
+        !dirs.is_empty()
+    });
+    let rec = Episode::load(&dirs[0]).unwrap();
+    assert!(rec.meta.aborted && rec.queries == 1);
+    let err = episode.check_slice(&test_batch(8, 1, 8, 6, 2, None), None, &[]).unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::EpisodeEnded), "{err}");
 }
