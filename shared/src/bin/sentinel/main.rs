@@ -7,6 +7,16 @@
 //! - `sentinel demo` and `sentinel vlm` run the binaries of the `sentinel-sim` and
 //!   `sentinel-vlm` crates.
 
+/// `println!` for results: a closed stdout (`sentinel ... | head`) ends the program quietly.
+macro_rules! outln {
+    ($($t:tt)*) => { $crate::write_stdout(format_args!($($t)*), true) };
+}
+
+/// `print!` for results, like [`outln!`].
+macro_rules! out {
+    ($($t:tt)*) => { $crate::write_stdout(format_args!($($t)*), false) };
+}
+
 mod batch;
 mod calibrate;
 mod evaluate;
@@ -43,6 +53,20 @@ enum Command {
     Demo(forward::Args),
     /// Ask the configured VLM about a recorded episode (runs `sentinel-vlm`).
     Vlm(forward::Args),
+}
+
+/// Writes to stdout; exits with success when the reader has gone (broken pipe).
+fn write_stdout(args: std::fmt::Arguments<'_>, newline: bool) {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    let result = stdout.write_fmt(args).and_then(|()| if newline { stdout.write_all(b"\n") } else { Ok(()) });
+    if let Err(e) = result {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        eprintln!("error: writing to stdout: {e}");
+        std::process::exit(1);
+    }
 }
 
 fn main() -> std::process::ExitCode {
