@@ -1,0 +1,124 @@
+//! `sentinel-bench`: the latency benchmark harness (and, hidden, its client and echo-server
+//! process modes).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use sentinel_bench::echo::{self, WakeMode};
+use sentinel_bench::run::{self, Options, WakeSelection};
+
+/// Measures what sentineld adds to a 10 Hz control loop: round trip vs a bare iceoryx2 echo
+/// (the floor), the daemon's compute and CPU, and in-process STAC in Rust and Python.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    #[command(subcommand)]
+    mode: Option<Mode>,
+    /// The short run (under a minute): fewer queries per case.
+    #[arg(long)]
+    quick: bool,
+    /// JSON report; the CDF plots go next to it (`<stem>-cdf.svg`, `.png`).
+    #[arg(long, default_value = "target/sentinel-bench/latency.json")]
+    out: PathBuf,
+    /// Configs to run (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "pusht,close_box,push_chair,vla_stress")]
+    configs: Vec<String>,
+    /// Concurrent client processes at the paced rate; counts above 1 run on pusht.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
+    clients: Vec<usize>,
+    /// Wake-up mode of the daemon and the echo (`default`: event, plus one busy-poll pusht
+    /// case in the full run).
+    #[arg(long, value_enum, default_value = "default")]
+    wake: WakeSelection,
+    /// Measured queries per episode, for every case (overrides the mode's counts).
+    #[arg(long)]
+    queries: Option<usize>,
+    /// Concurrent, staggered episodes per client in the single-client paced cases.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Paced rate per episode, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    /// Skip the back-to-back cases.
+    #[arg(long)]
+    no_back_to_back: bool,
+    /// The sentineld binary (default: next to this binary).
+    #[arg(long)]
+    sentineld: Option<PathBuf>,
+    /// Python interpreter (default: `<repo>/.venv/bin/python`).
+    #[arg(long)]
+    python: Option<PathBuf>,
+    /// Skip the Python alternative and the Python client.
+    #[arg(long)]
+    no_python: bool,
+    /// Do not write the CDF plots.
+    #[arg(long)]
+    no_plot: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum Mode {
+    /// (internal) One client process of a case.
+    #[command(hide = true)]
+    Client {
+        /// The plan file.
+        #[arg(long)]
+        plan: PathBuf,
+    },
+    /// (internal) The bare iceoryx2 echo server (the floor).
+    #[command(hide = true)]
+    EchoServer {
+        /// Service-name prefix.
+        #[arg(long)]
+        prefix: String,
+        /// Wake-up mode.
+        #[arg(long, value_enum)]
+        wake: WakeMode,
+        /// Most clients.
+        #[arg(long, default_value_t = 64)]
+        max_clients: usize,
+    },
+}
+
+fn default_sentineld() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let dir = exe.parent().context("binary has no folder")?;
+    // Next to this binary (target/<profile>/), or one up when run from target/<profile>/deps.
+    let here = dir.join("sentineld");
+    if here.exists() {
+        return Ok(here);
+    }
+    Ok(dir.parent().map(|p| p.join("sentineld")).filter(|p| p.exists()).unwrap_or(here))
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    match args.mode {
+        Some(Mode::Client { plan }) => sentinel_bench::client::run_client_process(&plan),
+        Some(Mode::EchoServer { prefix, wake, max_clients }) => echo::run_server_process(&prefix, wake, max_clients),
+        None => {
+            let options = Options {
+                quick: args.quick,
+                configs: args.configs,
+                clients: args.clients,
+                wake: args.wake,
+                queries: args.queries,
+                episodes: args.episodes,
+                rate_hz: args.rate_hz,
+                back_to_back: !args.no_back_to_back,
+                sentineld: match args.sentineld {
+                    Some(p) => p,
+                    None => default_sentineld()?,
+                },
+                python: args.python,
+                no_python: args.no_python,
+                out: args.out,
+                plot: !args.no_plot,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            run::run(&options).map(|_| ())
+        }
+    }
+}

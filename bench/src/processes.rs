@@ -1,0 +1,225 @@
+//! Child processes of the harness: the real `sentineld` (own config, unique prefix), the echo
+//! server, and the client processes; their start handshake, CPU time and shutdown.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+
+use crate::echo::WakeMode;
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A service prefix no other run (or parallel test) uses.
+pub fn unique_prefix(name: &str) -> String {
+    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) % 1_000_000_000;
+    format!("sentinel-bench/{name}-{}-{}-{nanos}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+}
+
+/// A child that is asked to stop with SIGTERM (SIGKILL after 10 s) when dropped.
+pub struct Managed {
+    /// The process.
+    pub child: Child,
+    /// What it is, for messages.
+    pub what: String,
+}
+
+impl Managed {
+    /// Its pid.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Fails if it already exited.
+    pub fn ensure_running(&mut self) -> Result<()> {
+        if let Some(status) = self.child.try_wait()? {
+            bail!("{} exited early ({status})", self.what);
+        }
+        Ok(())
+    }
+
+    /// SIGTERM, then waits for the exit.
+    pub fn stop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = self.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Managed {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// The sentineld configuration of a benchmark daemon: the shipped defaults except the prefix,
+/// the wake-up mode, no calibration folder (scores are computed, no alarm is raised: the
+/// compute is the same) and no recording.
+pub fn daemon_config(prefix: &str, wake: WakeMode) -> String {
+    format!(
+        "[service]\nprefix = {}\nwake = \"{}\"\nmax_clients = 128\nmax_episodes = 512\n\
+         [tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[log]\nfilter = \"warn\"\n",
+        toml_string(prefix),
+        wake.config_value()
+    )
+}
+
+fn toml_string(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+/// Starts `sentineld` with its own config file in `dir`; its log goes to `dir/sentineld.log`.
+pub fn start_daemon(sentineld: &Path, dir: &Path, prefix: &str, wake: WakeMode) -> Result<Managed> {
+    let config = dir.join("sentineld.toml");
+    std::fs::write(&config, daemon_config(prefix, wake)).with_context(|| format!("writing {}", config.display()))?;
+    let log = std::fs::File::create(dir.join("sentineld.log"))?;
+    let child = Command::new(sentineld)
+        .arg("--config")
+        .arg(&config)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting {}", sentineld.display()))?;
+    Ok(Managed { child, what: format!("sentineld ({})", sentineld.display()) })
+}
+
+/// The daemon's log, for error messages.
+pub fn daemon_log(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("sentineld.log")).unwrap_or_default()
+}
+
+/// Starts this binary's echo server and waits for its `READY`.
+pub fn start_echo(prefix: &str, wake: WakeMode, max_clients: usize) -> Result<Managed> {
+    let exe = std::env::current_exe()?;
+    let mut child = Command::new(exe)
+        .args(["echo-server", "--prefix", prefix, "--wake", wake.config_value(), "--max-clients"])
+        .arg(max_clients.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("starting the echo server")?;
+    let stdout = child.stdout.take().expect("piped");
+    let mut managed = Managed { child, what: "echo server".into() };
+    wait_ready(stdout, &mut managed)?;
+    Ok(managed)
+}
+
+fn wait_ready(stdout: ChildStdout, process: &mut Managed) -> Result<()> {
+    for line in BufReader::new(stdout).lines() {
+        if line?.trim() == "READY" {
+            return Ok(());
+        }
+    }
+    process.ensure_running()?;
+    bail!("{} closed its output before READY", process.what)
+}
+
+/// A client process waiting for the start line.
+pub struct ClientProcess {
+    /// The process.
+    pub process: Managed,
+    stdin: Option<ChildStdin>,
+    stdout: Option<ChildStdout>,
+}
+
+impl ClientProcess {
+    /// Starts `program args...` (a client: prints READY, then reads one line to start).
+    pub fn spawn(program: &Path, args: &[&str], what: String) -> Result<ClientProcess> {
+        let mut child = Command::new(program)
+            .args(args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting {what}"))?;
+        let stdin = child.stdin.take();
+        let stdout = child.stdout.take();
+        Ok(ClientProcess { process: Managed { child, what }, stdin, stdout })
+    }
+
+    /// Waits for READY.
+    pub fn wait_ready(&mut self) -> Result<()> {
+        let stdout = self.stdout.take().context("client output already read")?;
+        wait_ready(stdout, &mut self.process)
+    }
+
+    /// Writes the start line.
+    pub fn go(&mut self) -> Result<()> {
+        let stdin = self.stdin.as_mut().context("client input closed")?;
+        stdin.write_all(b"GO\n")?;
+        stdin.flush()?;
+        Ok(())
+    }
+
+    /// Waits for the exit; an error unless it succeeded.
+    pub fn finish(&mut self, timeout: Duration) -> Result<()> {
+        self.stdin = None;
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.process.child.try_wait()? {
+                if !status.success() {
+                    bail!("{} failed ({status})", self.process.what);
+                }
+                return Ok(());
+            }
+            if Instant::now() >= deadline {
+                bail!("{} did not finish within {timeout:?}", self.process.what);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+/// User + system CPU seconds of process `pid` so far (all its threads), from /proc.
+pub fn cpu_seconds(pid: u32) -> Result<f64> {
+    let path = PathBuf::from(format!("/proc/{pid}/stat"));
+    let stat = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).context("malformed /proc stat")?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| -> Result<f64> {
+        Ok(fields.get(i).context("short /proc stat")?.parse::<u64>().context("bad /proc stat field")? as f64)
+    };
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    Ok((ticks(11)? + ticks(12)?) / hz)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn own_cpu_time_is_readable_and_grows() {
+        let before = cpu_seconds(std::process::id()).unwrap();
+        let start = Instant::now();
+        let mut x = 0u64;
+        while start.elapsed() < Duration::from_millis(60) {
+            x = std::hint::black_box(x.wrapping_add(1));
+        }
+        assert!(cpu_seconds(std::process::id()).unwrap() >= before);
+    }
+
+    #[test]
+    fn daemon_config_is_toml() {
+        let text = daemon_config("a\"b", WakeMode::BusyPoll);
+        let v: toml::Value = toml::from_str(&text).unwrap();
+        assert_eq!(v["service"]["prefix"].as_str(), Some("a\"b"));
+        assert_eq!(v["service"]["wake"].as_str(), Some("busy_poll"));
+    }
+}

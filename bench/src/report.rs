@@ -1,0 +1,278 @@
+//! The report: the JSON document (`machine` + `runs`), the table on stdout and the targets.
+
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+use crate::stats::Percentiles;
+
+/// One measured case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Run {
+    /// Config name (`pusht`, `close_box`, `push_chair`, `vla_stress`).
+    pub config: String,
+    /// `rust` or `python`: which client library sent the checks.
+    pub client: String,
+    /// Queries per second per episode; `null` when back to back.
+    pub rate_hz: Option<f64>,
+    /// Concurrent client processes (policies).
+    pub clients: usize,
+    /// Measured checks (all clients, all episodes; warm-up excluded).
+    pub queries: usize,
+    /// Round trip: batch written in shared memory -> verdict read.
+    pub rtt_us: Option<Percentiles>,
+    /// Bare iceoryx2 echo round trip, same payload, same wake-up mode, same cadence.
+    pub floor_us: Option<Percentiles>,
+    /// `rtt_us - floor_us`, percentile by percentile.
+    pub added_us: Option<Percentiles>,
+    /// The daemon's own compute time per check (from the verdicts).
+    pub daemon_compute_us: Option<Percentiles>,
+    /// STAC computed in the client's process: `StacWorkspace` for Rust, NumPy + scikit-learn
+    /// (the authors' way) for Python.
+    pub in_process_us: Option<Percentiles>,
+    /// Daemon CPU time over the measured part / its wall time, percent of one core.
+    pub daemon_cpu_percent: Option<f64>,
+    /// sentineld's `service.wake` (and the echo's).
+    pub wake: String,
+    /// Concurrent episodes per client process.
+    pub episodes_per_client: usize,
+    /// How the queries were paced.
+    pub pacing: String,
+    /// Why something is missing, if it is.
+    pub note: Option<String>,
+}
+
+/// The host the run was measured on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Machine {
+    /// `/proc/cpuinfo` model name.
+    pub cpu_model: String,
+    /// Logical CPUs this process may run on.
+    pub logical_cpus: usize,
+    /// Total memory, GiB.
+    pub memory_gib: f64,
+    /// Kernel release.
+    pub kernel: String,
+    /// `/proc/loadavg` (1, 5, 15 min) when the run started.
+    pub loadavg_start: [f64; 3],
+    /// `/proc/loadavg` when it ended.
+    pub loadavg_end: [f64; 3],
+    /// Unix time the run started, seconds.
+    pub started_unix_s: u64,
+    /// Wall time of the whole run, seconds.
+    pub wall_s: f64,
+    /// The iceoryx2 version of every process.
+    pub iceoryx2: String,
+    /// The sentineld binary measured.
+    pub sentineld: String,
+    /// `--quick` or full.
+    pub mode: String,
+}
+
+/// One target of the issue, as measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Target {
+    /// What is promised.
+    pub target: String,
+    /// The measured value, in words.
+    pub measured: String,
+    /// `true` met, `false` missed, `null` not measured.
+    pub met: Option<bool>,
+}
+
+/// The JSON document.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Host facts.
+    pub machine: Machine,
+    /// Every case.
+    pub runs: Vec<Run>,
+    /// The issue's targets against these runs.
+    pub targets: Vec<Target>,
+    /// The command line that produced it.
+    pub command: String,
+    /// What was skipped, and why.
+    pub notes: Vec<String>,
+}
+
+fn cell(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| if v.abs() >= 100.0 { format!("{v:.0}") } else { format!("{v:.1}") })
+}
+
+fn quad(p: &Option<Percentiles>) -> [String; 4] {
+    [cell(p.map(|p| p.p50)), cell(p.map(|p| p.p99)), cell(p.map(|p| p.p999)), cell(p.map(|p| p.max))]
+}
+
+/// The table printed on stdout (microseconds).
+pub fn table(runs: &[Run]) -> String {
+    let header = [
+        "config",
+        "client",
+        "wake",
+        "rate",
+        "cl",
+        "ep",
+        "queries",
+        "rtt p50",
+        "p99",
+        "p99.9",
+        "max",
+        "floor p50",
+        "p99",
+        "p99.9",
+        "max",
+        "added p50",
+        "p99",
+        "p99.9",
+        "compute p50",
+        "p99",
+        "in-proc p50",
+        "p99",
+        "cpu %",
+    ];
+    let mut rows: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
+    for r in runs {
+        let [a50, a99, a999, amax] = quad(&r.rtt_us);
+        let [f50, f99, f999, fmax] = quad(&r.floor_us);
+        let [d50, d99, d999, _] = quad(&r.added_us);
+        let [c50, c99, _, _] = quad(&r.daemon_compute_us);
+        let [i50, i99, _, _] = quad(&r.in_process_us);
+        rows.push(vec![
+            r.config.clone(),
+            r.client.clone(),
+            r.wake.clone(),
+            r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
+            r.clients.to_string(),
+            r.episodes_per_client.to_string(),
+            r.queries.to_string(),
+            a50,
+            a99,
+            a999,
+            amax,
+            f50,
+            f99,
+            f999,
+            fmax,
+            d50,
+            d99,
+            d999,
+            c50,
+            c99,
+            i50,
+            i99,
+            cell(r.daemon_cpu_percent),
+        ]);
+    }
+    let widths: Vec<usize> = (0..header.len()).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
+    let mut out = String::new();
+    for (i, row) in rows.iter().enumerate() {
+        let line: Vec<String> = row
+            .iter()
+            .enumerate()
+            .map(|(c, v)| if c < 3 { format!("{v:<w$}", w = widths[c]) } else { format!("{v:>w$}", w = widths[c]) })
+            .collect();
+        let _ = writeln!(out, "{}", line.join("  ").trim_end());
+        if i == 0 {
+            let _ = writeln!(out, "{}", "-".repeat(widths.iter().sum::<usize>() + 2 * (widths.len() - 1)));
+        }
+    }
+    for r in runs.iter().filter(|r| r.note.is_some()) {
+        let _ = writeln!(out, "note ({} {} {}): {}", r.config, r.client, r.clients, r.note.as_deref().unwrap_or(""));
+    }
+    out
+}
+
+/// The table in Markdown (for docs/latency.md).
+pub fn markdown_table(runs: &[Run]) -> String {
+    let mut out = String::from(
+        "| config | client | wake | rate | clients | ep/client | queries | rtt p50 / p99 / p99.9 / max | floor p50 / p99 / p99.9 / max | added p50 / p99 / p99.9 | daemon compute p50 / p99 | in-process p50 / p99 | daemon CPU % |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in runs {
+        let q = |p: &Option<Percentiles>, n: usize| quad(p)[..n].join(" / ");
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.config,
+            r.client,
+            r.wake,
+            r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
+            r.clients,
+            r.episodes_per_client,
+            r.queries,
+            q(&r.rtt_us, 4),
+            q(&r.floor_us, 4),
+            q(&r.added_us, 3),
+            q(&r.daemon_compute_us, 2),
+            q(&r.in_process_us, 2),
+            cell(r.daemon_cpu_percent)
+        );
+    }
+    out
+}
+
+fn find<'a>(runs: &'a [Run], config: &str, client: &str, clients: usize) -> Option<&'a Run> {
+    runs.iter().find(|r| {
+        r.config == config
+            && r.client == client
+            && r.clients == clients
+            && r.wake == "event"
+            && r.rate_hz.is_some_and(|h| (h - 10.0).abs() < 1e-9)
+            && r.added_us.is_some()
+    })
+}
+
+/// The issue's targets, evaluated on event-driven 10 Hz runs.
+pub fn targets(runs: &[Run]) -> Vec<Target> {
+    let mut out = Vec::new();
+    for client in ["rust", "python"] {
+        for config in ["pusht", "close_box", "push_chair"] {
+            let run = find(runs, config, client, 1);
+            out.push(Target {
+                target: format!("{config}, {client} client, 10 Hz: added p99 < 1000 us"),
+                measured: run.and_then(|r| r.added_us).map_or("not measured".into(), |a| format!("{:.0} us", a.p99)),
+                met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
+            });
+        }
+    }
+    let run = find(runs, "pusht", "rust", 1);
+    out.push(Target {
+        target: "pusht, rust client, 10 Hz: added p50 <= 2 x floor p50".into(),
+        measured: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {
+            (Some(a), Some(f)) => format!("added {:.0} us, floor {:.0} us ({:.2}x)", a.p50, f.p50, a.p50 / f.p50),
+            _ => "not measured".into(),
+        },
+        met: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {
+            (Some(a), Some(f)) => Some(a.p50 <= 2.0 * f.p50),
+            _ => None,
+        },
+    });
+    let run = find(runs, "pusht", "rust", 64);
+    out.push(Target {
+        target: "pusht, 64 concurrent policies at 10 Hz: added p99 < 1000 us".into(),
+        measured: run
+            .and_then(|r| r.added_us)
+            .zip(run.and_then(|r| r.rtt_us))
+            .map_or("not measured".into(), |(a, t)| format!("added {:.0} us (round trip {:.0} us)", a.p99, t.p99)),
+        met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
+    });
+    out.push(Target {
+        target: "pusht, 64 concurrent policies at 10 Hz: daemon < 50% of one core".into(),
+        measured: run.and_then(|r| r.daemon_cpu_percent).map_or("not measured".into(), |c| format!("{c:.1}%")),
+        met: run.and_then(|r| r.daemon_cpu_percent).map(|c| c < 50.0),
+    });
+    out
+}
+
+/// The targets as text lines.
+pub fn targets_text(targets: &[Target]) -> String {
+    let mut out = String::new();
+    for t in targets {
+        let mark = match t.met {
+            Some(true) => "met   ",
+            Some(false) => "MISSED",
+            None => "n/a   ",
+        };
+        let _ = writeln!(out, "[{mark}] {} -- {}", t.target, t.measured);
+    }
+    out
+}

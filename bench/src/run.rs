@@ -1,0 +1,537 @@
+//! The harness: which cases run, and running one case (daemon, echo server, client processes,
+//! CPU accounting) into a [`Run`].
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+
+use crate::configs::BenchConfig;
+use crate::echo::WakeMode;
+use crate::plan::{ClientPlan, ClientSamples, client_phase, pacing_text};
+use crate::plot::Panel;
+use crate::processes::{self, ClientProcess, Managed};
+use crate::report::{Report, Run};
+use crate::stats::Percentiles;
+use crate::{machine, pool, python, report};
+
+/// Which wake-up modes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WakeSelection {
+    /// Everything event-driven; the full run adds one busy-polling pusht case.
+    Default,
+    /// Everything event-driven.
+    Event,
+    /// Everything busy-polling.
+    #[value(name = "busy_poll")]
+    BusyPoll,
+    /// The whole matrix in both modes.
+    Both,
+}
+
+/// What the harness runs.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// The short run (under a minute).
+    pub quick: bool,
+    /// Configs to run.
+    pub configs: Vec<String>,
+    /// Concurrent client counts at the paced rate (1 runs for every config, more for pusht).
+    pub clients: Vec<usize>,
+    /// Wake-up modes.
+    pub wake: WakeSelection,
+    /// Measured queries per episode (overrides the mode's default for every case).
+    pub queries: Option<usize>,
+    /// Concurrent episodes of the single-client paced cases.
+    pub episodes: Option<usize>,
+    /// The paced rate, Hz.
+    pub rate_hz: f64,
+    /// Also run back to back.
+    pub back_to_back: bool,
+    /// The sentineld binary.
+    pub sentineld: PathBuf,
+    /// Python interpreter (`None`: `<repo>/.venv/bin/python`).
+    pub python: Option<PathBuf>,
+    /// Skip everything Python.
+    pub no_python: bool,
+    /// The JSON output.
+    pub out: PathBuf,
+    /// Write the CDF plots.
+    pub plot: bool,
+    /// The command line, for the report.
+    pub command: String,
+}
+
+/// Which client library drives a case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClientKind {
+    /// `sentinel_client`, this binary's client mode.
+    Rust,
+    /// The Python client, through `bench/latency_python.py`.
+    Python,
+}
+
+impl ClientKind {
+    fn name(self) -> &'static str {
+        match self {
+            ClientKind::Rust => "rust",
+            ClientKind::Python => "python",
+        }
+    }
+}
+
+/// One case of the matrix.
+#[derive(Debug, Clone)]
+pub struct Case {
+    /// Shape and settings.
+    pub config: BenchConfig,
+    /// Client library.
+    pub client: ClientKind,
+    /// Paced rate, `None`: back to back.
+    pub rate_hz: Option<f64>,
+    /// Client processes.
+    pub clients: usize,
+    /// Episodes per client.
+    pub episodes: usize,
+    /// Measured queries per episode.
+    pub queries: usize,
+    /// Wake-up mode of the daemon and the echo.
+    pub wake: WakeMode,
+}
+
+/// Warm-up queries per episode (query 0 computes no distance; the first loans map memory).
+const WARMUP: usize = 3;
+/// Queries a paced 10 Hz case must reach in the full run.
+const FULL_QUERIES: usize = 3000;
+
+/// The matrix of cases for `options` (Python cases are added by [`run`] when possible).
+pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
+    let configs: Vec<BenchConfig> = options.configs.iter().map(|c| BenchConfig::by_name(c)).collect::<Result<_>>()?;
+    let rate = Some(options.rate_hz);
+    let episodes = options.episodes.unwrap_or(if options.quick { 5 } else { 5 });
+    let paced_queries = |clients: usize| {
+        options.queries.unwrap_or(if options.quick {
+            30
+        } else {
+            FULL_QUERIES.div_ceil(clients * episodes.max(1)).max(100)
+        })
+    };
+    let wakes: &[WakeMode] = match options.wake {
+        WakeSelection::Default | WakeSelection::Event => &[WakeMode::Event],
+        WakeSelection::BusyPoll => &[WakeMode::BusyPoll],
+        WakeSelection::Both => &[WakeMode::Event, WakeMode::BusyPoll],
+    };
+    let crowd = configs.iter().find(|c| c.name == "pusht").or(configs.first()).cloned();
+    let mut cases = Vec::new();
+    for &wake in wakes {
+        for config in &configs {
+            let queries = paced_queries(1);
+            cases.push(Case {
+                config: config.clone(),
+                client: ClientKind::Rust,
+                rate_hz: rate,
+                clients: 1,
+                episodes,
+                queries,
+                wake,
+            });
+        }
+        if options.back_to_back {
+            for config in &configs {
+                let queries = options.queries.unwrap_or(if options.quick { 200 } else { FULL_QUERIES });
+                cases.push(Case {
+                    config: config.clone(),
+                    client: ClientKind::Rust,
+                    rate_hz: None,
+                    clients: 1,
+                    episodes: 1,
+                    queries,
+                    wake,
+                });
+            }
+        }
+        if let Some(config) = &crowd {
+            for &n in options.clients.iter().filter(|&&n| n > 1) {
+                let queries =
+                    options.queries.unwrap_or(if options.quick { 30 } else { FULL_QUERIES.div_ceil(n).max(100) });
+                cases.push(Case {
+                    config: config.clone(),
+                    client: ClientKind::Rust,
+                    rate_hz: rate,
+                    clients: n,
+                    episodes: 1,
+                    queries,
+                    wake,
+                });
+            }
+        }
+    }
+    if options.wake == WakeSelection::Default
+        && !options.quick
+        && let Some(config) = &crowd
+    {
+        let queries = paced_queries(1);
+        let wake = WakeMode::BusyPoll;
+        cases.push(Case {
+            config: config.clone(),
+            client: ClientKind::Rust,
+            rate_hz: rate,
+            clients: 1,
+            episodes,
+            queries,
+            wake,
+        });
+    }
+    Ok(cases)
+}
+
+/// Everything measured in one case, all clients merged.
+#[derive(Debug, Default)]
+struct Merged {
+    samples: ClientSamples,
+    cpu_percent: Option<f64>,
+}
+
+impl Merged {
+    fn add(&mut self, s: ClientSamples) {
+        self.samples.rtt_us.extend(s.rtt_us);
+        self.samples.compute_us.extend(s.compute_us);
+        self.samples.floor_us.extend(s.floor_us);
+        self.samples.in_process_us.extend(s.in_process_us);
+    }
+}
+
+struct Spawned {
+    process: ClientProcess,
+    out: PathBuf,
+}
+
+/// Writes client `index`'s plan into `dir` and starts it.
+fn spawn_client(kind: ClientKind, plan: ClientPlan, dir: &Path, python: Option<&Path>) -> Result<Spawned> {
+    let plan_path = dir.join(format!("client-{}-{}.json", kind.name(), plan.client_index));
+    std::fs::write(&plan_path, serde_json::to_string_pretty(&plan)?)?;
+    let plan_arg = plan_path.to_string_lossy().into_owned();
+    let what = format!("{} client {}", kind.name(), plan.client_index);
+    let process = match kind {
+        ClientKind::Rust => ClientProcess::spawn(&std::env::current_exe()?, &["client", "--plan", &plan_arg], what)?,
+        ClientKind::Python => {
+            let python = python.context("no Python interpreter")?;
+            let script = python::script().to_string_lossy().into_owned();
+            ClientProcess::spawn(python, &[&script, "--client", &plan_arg], what)?
+        }
+    };
+    Ok(Spawned { process, out: plan.out })
+}
+
+/// Starts every client, waits for all READY, starts them together, waits for the end, and
+/// measures the daemon's CPU share over the measured part.
+fn run_clients(mut clients: Vec<Spawned>, daemon: Option<&mut Managed>, budget: Duration) -> Result<Merged> {
+    for c in &mut clients {
+        c.process.wait_ready()?;
+    }
+    let mut daemon = daemon;
+    if let Some(d) = daemon.as_deref_mut() {
+        d.ensure_running()?;
+    }
+    let cpu_start = daemon.as_deref().map(|d| processes::cpu_seconds(d.pid())).transpose()?;
+    let start = Instant::now();
+    for c in &mut clients {
+        c.process.go()?;
+    }
+    for c in &mut clients {
+        c.process.finish(budget)?;
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let mut merged = Merged::default();
+    if let (Some(d), Some(before)) = (daemon.as_deref(), cpu_start) {
+        let used = processes::cpu_seconds(d.pid())? - before;
+        merged.cpu_percent = Some(100.0 * used / wall.max(1e-9));
+    }
+    for c in clients {
+        let text = std::fs::read_to_string(&c.out).with_context(|| format!("reading {}", c.out.display()))?;
+        merged.add(serde_json::from_str(&text).with_context(|| format!("parsing {}", c.out.display()))?);
+    }
+    Ok(merged)
+}
+
+/// Runs one case in `dir` with the batch pool `pool`.
+fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Option<&Path>) -> Result<Merged> {
+    let prefix = processes::unique_prefix(&case.config.name);
+    let plan = |index: usize, sentinel: bool, echo: bool, in_process: bool, phase: f64| ClientPlan {
+        prefix: prefix.clone(),
+        client_index: index,
+        config: case.config.clone(),
+        pool: pool.to_path_buf(),
+        episodes: case.episodes,
+        queries: case.queries,
+        warmup: WARMUP,
+        rate_hz: case.rate_hz,
+        phase,
+        sentinel,
+        echo,
+        in_process,
+        timeout_s: 10.0,
+        out: dir.join(format!("samples-{index}-{}.json", u8::from(sentinel))),
+    };
+    let budget = match case.rate_hz {
+        Some(r) => Duration::from_secs_f64((case.queries as f64 + 1.0) / r + 60.0),
+        None => Duration::from_secs(900),
+    };
+    let daemon_dir = dir.join("daemon");
+    std::fs::create_dir_all(&daemon_dir)?;
+    let start_daemon = || processes::start_daemon(&options.sentineld, &daemon_dir, &prefix, case.wake);
+    let with_log = |e: anyhow::Error| e.context(format!("sentineld log:\n{}", processes::daemon_log(&daemon_dir)));
+
+    match (case.client, case.wake) {
+        (ClientKind::Rust, WakeMode::Event) => {
+            let mut daemon = start_daemon()?;
+            let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
+            let clients = (0..case.clients)
+                .map(|i| spawn_client(ClientKind::Rust, plan(i, true, true, i == 0, client_phase(i)), dir, None))
+                .collect::<Result<Vec<_>>>()?;
+            run_clients(clients, Some(&mut daemon), budget).map_err(with_log)
+        }
+        (ClientKind::Rust, WakeMode::BusyPoll) => {
+            // Two spinning servers would starve everything on a small machine: the floor
+            // (and the in-process STAC) first, then the daemon, each alone.
+            let floor = {
+                let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
+                let clients = (0..case.clients)
+                    .map(|i| spawn_client(ClientKind::Rust, plan(i, false, true, i == 0, client_phase(i)), dir, None))
+                    .collect::<Result<Vec<_>>>()?;
+                run_clients(clients, None, budget)?
+            };
+            let mut daemon = start_daemon()?;
+            let clients = (0..case.clients)
+                .map(|i| spawn_client(ClientKind::Rust, plan(i, true, false, false, client_phase(i)), dir, None))
+                .collect::<Result<Vec<_>>>()?;
+            let mut merged = run_clients(clients, Some(&mut daemon), budget).map_err(with_log)?;
+            merged.samples.floor_us = floor.samples.floor_us;
+            merged.samples.in_process_us = floor.samples.in_process_us;
+            Ok(merged)
+        }
+        (ClientKind::Python, wake) => {
+            if wake != WakeMode::Event {
+                bail!("Python cases run event-driven only");
+            }
+            let mut daemon = start_daemon()?;
+            let _echo = processes::start_echo(&prefix, wake, 2)?;
+            // The Python client checks; a Rust process measures the bare-iceoryx2 floor beside
+            // it at the same cadence, half a slot later.
+            let clients = vec![
+                spawn_client(ClientKind::Python, plan(0, true, false, false, 0.0), dir, python)?,
+                spawn_client(ClientKind::Rust, plan(1, false, true, false, 0.5), dir, None)?,
+            ];
+            run_clients(clients, Some(&mut daemon), budget).map_err(with_log)
+        }
+    }
+}
+
+fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Option<String>) -> Run {
+    let s = &merged.samples;
+    let rtt = Percentiles::of(&s.rtt_us);
+    let floor = Percentiles::of(&s.floor_us);
+    let mut pacing = pacing_text(case.rate_hz, case.episodes);
+    if case.client == ClientKind::Python {
+        pacing.push_str("; in_process_us: NumPy + scikit-learn, back to back");
+    }
+    if case.wake == WakeMode::BusyPoll {
+        pacing
+            .push_str("; busy_poll: floor measured first, then the daemon (two spinning servers would share 2 cores)");
+    }
+    Run {
+        config: case.config.name.clone(),
+        client: case.client.name().into(),
+        rate_hz: case.rate_hz,
+        clients: case.clients,
+        queries: s.rtt_us.len(),
+        rtt_us: rtt,
+        floor_us: floor,
+        added_us: rtt.zip(floor).map(|(r, f)| r.minus(&f)),
+        daemon_compute_us: Percentiles::of(&s.compute_us),
+        in_process_us: Percentiles::of(in_process.unwrap_or(&s.in_process_us)),
+        daemon_cpu_percent: merged.cpu_percent,
+        wake: case.wake.config_value().into(),
+        episodes_per_client: case.episodes,
+        pacing,
+        note,
+    }
+}
+
+fn panel(run: &Run, merged: &Merged, in_process: Option<&[f64]>) -> Panel {
+    let s = &merged.samples;
+    let rate = run.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz"));
+    Panel {
+        title: format!("{} {} {rate} x{} ({})", run.config, run.client, run.clients, run.wake),
+        series: vec![
+            ("round trip", s.rtt_us.clone()),
+            ("floor (iceoryx2 echo)", s.floor_us.clone()),
+            ("daemon compute", s.compute_us.clone()),
+            ("in-process STAC", in_process.map_or_else(|| s.in_process_us.clone(), <[f64]>::to_vec)),
+        ],
+    }
+}
+
+/// Runs everything, prints the table and writes the JSON and plots. Returns the report.
+pub fn run(options: &Options) -> Result<Report> {
+    if !options.sentineld.exists() {
+        bail!(
+            "sentineld not found at {}; build it with `cargo build --release -p sentineld` or pass --sentineld",
+            options.sentineld.display()
+        );
+    }
+    let wall = Instant::now();
+    let mut machine =
+        machine::describe(&options.sentineld.display().to_string(), if options.quick { "quick" } else { "full" });
+    let work = tempfile::Builder::new().prefix("sentinel-bench-").tempdir()?;
+    let mut cases = plan_cases(options)?;
+
+    // One pool per config, shared by every client of every case.
+    let mut pools: BTreeMap<String, PathBuf> = BTreeMap::new();
+    for name in &options.configs {
+        let config = BenchConfig::by_name(name)?;
+        let path = work.path().join(format!("pool-{name}.f32"));
+        pool::write(&path, &pool::generate(&config, 7))?;
+        pools.insert(name.clone(), path);
+    }
+
+    // Python: the authors' STAC for every config, and the Python client's cases if it imports.
+    let mut notes: Vec<String> = Vec::new();
+    let mut sklearn: Option<BTreeMap<String, Vec<f64>>> = None;
+    let mut python_client_note: Option<String> = None;
+    let interpreter = if options.no_python {
+        Err("--no-python given".to_string())
+    } else {
+        python::interpreter(options.python.as_deref())
+    };
+    match &interpreter {
+        Ok(py) => {
+            let jobs: Vec<(BenchConfig, PathBuf)> = options
+                .configs
+                .iter()
+                .map(|n| Ok((BenchConfig::by_name(n)?, pools[n].clone())))
+                .collect::<Result<_>>()?;
+            let n = if options.quick { 10 } else { 200 };
+            eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries per config)");
+            match python::sklearn_in_process(py, work.path(), &jobs, n)? {
+                Ok(times) => sklearn = Some(times),
+                Err(skip) => notes.push(format!("Python alternative skipped: {skip}")),
+            }
+            match python::probe_client(py) {
+                Ok(()) => {
+                    for name in &options.configs {
+                        let queries = cases
+                            .iter()
+                            .find(|c| c.config.name == *name && c.clients == 1 && c.rate_hz.is_some())
+                            .map(|c| c.queries);
+                        cases.push(Case {
+                            config: BenchConfig::by_name(name)?,
+                            client: ClientKind::Python,
+                            rate_hz: Some(options.rate_hz),
+                            clients: 1,
+                            episodes: options.episodes.unwrap_or(5),
+                            queries: queries.unwrap_or(30),
+                            wake: WakeMode::Event,
+                        });
+                    }
+                }
+                Err(skip) => python_client_note = Some(format!("Python client runs skipped: {skip}")),
+            }
+        }
+        Err(skip) => notes.push(skip.clone()),
+    }
+
+    let mut runs = Vec::new();
+    let mut panels = Vec::new();
+    let total = cases.len();
+    for (i, case) in cases.iter().enumerate() {
+        eprintln!(
+            "sentinel-bench: [{}/{total}] {} {} {} x{} clients x{} episodes x{} queries ({})",
+            i + 1,
+            case.config.name,
+            case.client.name(),
+            case.rate_hz.map_or("back to back".into(), |h| format!("{h} Hz")),
+            case.clients,
+            case.episodes,
+            case.queries,
+            case.wake.config_value()
+        );
+        let dir = work.path().join(format!("case-{i}"));
+        std::fs::create_dir_all(&dir)?;
+        let in_process = match case.client {
+            ClientKind::Python => sklearn.as_ref().and_then(|m| m.get(&case.config.name)).map(Vec::as_slice),
+            ClientKind::Rust => None,
+        };
+        let (merged, note) = match run_case(case, options, &pools[&case.config.name], &dir, interpreter.as_deref().ok())
+        {
+            Ok(m) => (m, None),
+            Err(e) => {
+                eprintln!("sentinel-bench: case failed: {e:#}");
+                (Merged::default(), Some(format!("failed: {e:#}")))
+            }
+        };
+        let run = summarise(case, &merged, in_process, note);
+        panels.push(panel(&run, &merged, in_process));
+        runs.push(run);
+    }
+    // Without the Python client, the authors' way still shows as Python runs with no round trip.
+    if let (Some(note), Some(times)) = (&python_client_note, &sklearn) {
+        for name in &options.configs {
+            let case = Case {
+                config: BenchConfig::by_name(name)?,
+                client: ClientKind::Python,
+                rate_hz: Some(options.rate_hz),
+                clients: 1,
+                episodes: 0,
+                queries: 0,
+                wake: WakeMode::Event,
+            };
+            let mut run = summarise(&case, &Merged::default(), times.get(name).map(Vec::as_slice), Some(note.clone()));
+            run.pacing = format!(
+                "in_process_us only: NumPy + scikit-learn, back to back, {} queries",
+                times.get(name).map_or(0, Vec::len)
+            );
+            runs.push(run);
+        }
+    } else if let Some(note) = python_client_note {
+        notes.push(note);
+    }
+
+    machine.loadavg_end = machine::loadavg();
+    machine.wall_s = wall.elapsed().as_secs_f64();
+    let targets = report::targets(&runs);
+    let report = Report { machine, runs, targets, command: options.command.clone(), notes: notes.clone() };
+
+    if let Some(parent) = options.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    std::fs::write(&options.out, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", options.out.display()))?;
+    println!("{}", report::table(&report.runs));
+    println!("All times in microseconds. added = rtt - floor, percentile by percentile (difference of percentiles).");
+    println!(
+        "Machine: {} x {} ({}), load {:?} -> {:?}; shared and noisy: other tenants compile concurrently.",
+        report.machine.logical_cpus,
+        report.machine.cpu_model,
+        report.machine.kernel,
+        report.machine.loadavg_start,
+        report.machine.loadavg_end
+    );
+    for note in &report.notes {
+        println!("note: {note}");
+    }
+    println!("\nTargets (shown, never asserted):\n{}", report::targets_text(&report.targets));
+    println!("JSON: {}", options.out.display());
+    if options.plot {
+        let stem = options.out.file_stem().and_then(|s| s.to_str()).unwrap_or("latency");
+        for ext in ["svg", "png"] {
+            let path = options.out.with_file_name(format!("{stem}-cdf.{ext}"));
+            match crate::plot::write_cdfs(&path, &panels) {
+                Ok(()) => println!("CDF plot: {}", path.display()),
+                Err(e) => println!("note: CDF plot {} not written: {e:#}", path.display()),
+            }
+        }
+    }
+    Ok(report)
+}

@@ -1,0 +1,108 @@
+//! End to end: a tiny case with the real sentineld, real client processes and the echo server;
+//! checks the report's JSON shape and internal consistency (never timings).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+/// `sentineld` of the same profile as this test, built if missing (the harness spawns it).
+fn sentineld() -> PathBuf {
+    let exe = Path::new(env!("CARGO_BIN_EXE_sentinel-bench"));
+    let path = exe.parent().unwrap().join("sentineld");
+    if !path.exists() {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("Cargo.toml");
+        let mut build = Command::new(cargo);
+        build.args(["build", "-p", "sentineld", "--manifest-path"]).arg(&manifest);
+        if path.parent().and_then(|p| p.file_name()).is_some_and(|n| n == "release") {
+            build.arg("--release");
+        }
+        assert!(build.status().expect("cargo runs").success(), "building sentineld");
+    }
+    assert!(path.exists(), "{} missing after the build", path.display());
+    path
+}
+
+fn percentiles(run: &Value, key: &str) -> Option<[f64; 4]> {
+    let p = &run[key];
+    if p.is_null() {
+        return None;
+    }
+    let field = |k: &str| p[k].as_f64().unwrap_or_else(|| panic!("{key}.{k} is a number in {run}"));
+    Some([field("p50"), field("p99"), field("p999"), field("max")])
+}
+
+#[test]
+fn tiny_run_writes_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("latency.json");
+    let status = Command::new(env!("CARGO_BIN_EXE_sentinel-bench"))
+        .args(["--quick", "--configs", "pusht", "--clients", "1,2", "--queries", "4", "--episodes", "2"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--sentineld")
+        .arg(sentineld())
+        .status()
+        .expect("sentinel-bench runs");
+    assert!(status.success(), "sentinel-bench failed");
+
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!(report["machine"].is_object());
+    assert!(report["machine"]["logical_cpus"].as_u64().unwrap() >= 1);
+    let runs = report["runs"].as_array().expect("runs is an array");
+    let keys = [
+        "config",
+        "client",
+        "rate_hz",
+        "clients",
+        "queries",
+        "rtt_us",
+        "floor_us",
+        "added_us",
+        "daemon_compute_us",
+        "in_process_us",
+        "daemon_cpu_percent",
+    ];
+    for run in runs {
+        for key in keys {
+            assert!(run.get(key).is_some(), "run lacks {key}: {run}");
+        }
+        assert!(matches!(run["client"].as_str(), Some("rust" | "python")), "{run}");
+    }
+
+    // The Rust cases: 10 Hz x1 (2 episodes), back to back x1, 10 Hz x2 (one episode each).
+    let rust: Vec<&Value> = runs.iter().filter(|r| r["client"] == "rust").collect();
+    let shapes: Vec<(Option<f64>, u64, u64)> = rust
+        .iter()
+        .map(|r| (r["rate_hz"].as_f64(), r["clients"].as_u64().unwrap(), r["queries"].as_u64().unwrap()))
+        .collect();
+    assert_eq!(shapes, vec![(Some(10.0), 1, 8), (None, 1, 4), (Some(10.0), 2, 8)], "{report}");
+    for run in &rust {
+        assert_eq!(run["config"], "pusht");
+        assert!(run["note"].is_null(), "{run}");
+        let rtt = percentiles(run, "rtt_us").expect("rtt measured");
+        let floor = percentiles(run, "floor_us").expect("floor measured");
+        let added = percentiles(run, "added_us").expect("added computed");
+        let compute = percentiles(run, "daemon_compute_us").expect("compute reported");
+        percentiles(run, "in_process_us").expect("in-process measured");
+        for p in [rtt, floor, compute] {
+            assert!(p.windows(2).all(|w| w[0] <= w[1]) && p[0] > 0.0, "{p:?} in {run}");
+        }
+        for i in 0..4 {
+            assert!((added[i] - (rtt[i] - floor[i])).abs() < 1e-6, "added = rtt - floor: {run}");
+        }
+        // The daemon's compute is part of the round trip it answers.
+        assert!(compute[0] < rtt[3], "{run}");
+        let cpu = run["daemon_cpu_percent"].as_f64().expect("cpu measured");
+        assert!((0.0..=200.0).contains(&cpu), "{run}");
+    }
+    // Python runs appear when .venv exists; without the Python client they carry a note.
+    for run in runs.iter().filter(|r| r["client"] == "python") {
+        if run["rtt_us"].is_null() {
+            assert!(run["note"].as_str().is_some_and(|n| !n.is_empty()), "{run}");
+        }
+    }
+    assert!(report["targets"].as_array().is_some_and(|t| !t.is_empty()));
+    assert!(dir.path().join("latency-cdf.svg").exists());
+}
