@@ -133,7 +133,15 @@ fn drain(
     notifiers: &mut HashMap<u64, Notifier<ipc::Service>>,
 ) -> usize {
     let mut served = 0;
-    while let Ok(Some(request)) = server.receive() {
+    loop {
+        let request = match server.receive() {
+            Ok(Some(request)) => request,
+            Ok(None) => break,
+            Err(e) => {
+                eprintln!("sentinel-bench echo server: receive failed: {e:?}");
+                break;
+            }
+        };
         let header = *request.user_header();
         let reply = Verdict { episode_id: header.episode_id, query_index: header.query_index, ..Verdict::default() };
         let _ = request.send_copy(reply);

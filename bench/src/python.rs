@@ -62,15 +62,18 @@ struct Job {
     gamma: serde_json::Value,
     bw: serde_json::Value,
     queries: usize,
+    budget_s: f64,
 }
 
-/// Times the authors' STAC (NumPy + scikit-learn) on each config's pool, `queries` per config,
-/// back to back. `Err(note)` when NumPy or scikit-learn is missing.
+/// Times the authors' STAC (NumPy + scikit-learn) on each config's pool, back to back: `queries`
+/// per config, or fewer (at least 3) once `budget_s` seconds are spent on it.
+/// `Err(note)` when NumPy or scikit-learn is missing.
 pub fn sklearn_in_process(
     python: &Path,
     dir: &Path,
     configs: &[(BenchConfig, PathBuf)],
     queries: usize,
+    budget_s: f64,
 ) -> Result<Result<BTreeMap<String, Vec<f64>>, String>> {
     let mut jobs = Vec::new();
     for (config, pool) in configs {
@@ -88,6 +91,7 @@ pub fn sklearn_in_process(
             gamma: value(gamma),
             bw: value(bw),
             queries,
+            budget_s,
         });
     }
     let jobs_path = dir.join("sklearn-jobs.json");

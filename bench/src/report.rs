@@ -238,7 +238,17 @@ pub fn targets(runs: &[Run]) -> Vec<Target> {
     out.push(Target {
         target: "pusht, rust client, 10 Hz: added p50 <= 2 x floor p50".into(),
         measured: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {
-            (Some(a), Some(f)) => format!("added {:.0} us, floor {:.0} us ({:.2}x)", a.p50, f.p50, a.p50 / f.p50),
+            (Some(a), Some(f)) => {
+                let compute = run.and_then(|r| r.daemon_compute_us).map_or(f64::NAN, |c| c.p50);
+                format!(
+                    "added {:.0} us, floor {:.0} us ({:.2}x); of the added, daemon compute p50 {compute:.0} us, \
+                     the rest {:.0} us",
+                    a.p50,
+                    f.p50,
+                    a.p50 / f.p50,
+                    a.p50 - compute
+                )
+            }
             _ => "not measured".into(),
         },
         met: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {

@@ -109,10 +109,10 @@ const FULL_QUERIES: usize = 3000;
 pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
     let configs: Vec<BenchConfig> = options.configs.iter().map(|c| BenchConfig::by_name(c)).collect::<Result<_>>()?;
     let rate = Some(options.rate_hz);
-    let episodes = options.episodes.unwrap_or(if options.quick { 5 } else { 5 });
+    let episodes = options.episodes.unwrap_or(5);
     let paced_queries = |clients: usize| {
         options.queries.unwrap_or(if options.quick {
-            30
+            20
         } else {
             FULL_QUERIES.div_ceil(clients * episodes.max(1)).max(100)
         })
@@ -139,7 +139,7 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         }
         if options.back_to_back {
             for config in &configs {
-                let queries = options.queries.unwrap_or(if options.quick { 200 } else { FULL_QUERIES });
+                let queries = options.queries.unwrap_or(if options.quick { 100 } else { FULL_QUERIES });
                 cases.push(Case {
                     config: config.clone(),
                     client: ClientKind::Rust,
@@ -154,7 +154,7 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         if let Some(config) = &crowd {
             for &n in options.clients.iter().filter(|&&n| n > 1) {
                 let queries =
-                    options.queries.unwrap_or(if options.quick { 30 } else { FULL_QUERIES.div_ceil(n).max(100) });
+                    options.queries.unwrap_or(if options.quick { 20 } else { FULL_QUERIES.div_ceil(n).max(100) });
                 cases.push(Case {
                     config: config.clone(),
                     client: ClientKind::Rust,
@@ -224,11 +224,22 @@ fn spawn_client(kind: ClientKind, plan: ClientPlan, dir: &Path, python: Option<&
     Ok(Spawned { process, out: plan.out })
 }
 
-/// Starts every client, waits for all READY, starts them together, waits for the end, and
-/// measures the daemon's CPU share over the measured part.
-fn run_clients(mut clients: Vec<Spawned>, daemon: Option<&mut Managed>, budget: Duration) -> Result<Merged> {
-    for c in &mut clients {
-        c.process.wait_ready()?;
+/// Starts the clients one after the other (each once the previous printed READY: with many
+/// clients joining at the same moment, sentineld was seen to never answer some of them, see
+/// docs/latency.md), starts them together, waits for the end, and measures the daemon's CPU
+/// share over the measured part.
+fn run_clients(
+    specs: Vec<(ClientKind, ClientPlan)>,
+    dir: &Path,
+    python: Option<&Path>,
+    daemon: Option<&mut Managed>,
+    budget: Duration,
+) -> Result<Merged> {
+    let mut clients = Vec::with_capacity(specs.len());
+    for (kind, plan) in specs {
+        let mut client = spawn_client(kind, plan, dir, python)?;
+        client.process.wait_ready()?;
+        clients.push(client);
     }
     let mut daemon = daemon;
     if let Some(d) = daemon.as_deref_mut() {
@@ -287,26 +298,24 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
         (ClientKind::Rust, WakeMode::Event) => {
             let mut daemon = start_daemon()?;
             let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
-            let clients = (0..case.clients)
-                .map(|i| spawn_client(ClientKind::Rust, plan(i, true, true, i == 0, client_phase(i)), dir, None))
-                .collect::<Result<Vec<_>>>()?;
-            run_clients(clients, Some(&mut daemon), budget).map_err(with_log)
+            let specs =
+                (0..case.clients).map(|i| (ClientKind::Rust, plan(i, true, true, i == 0, client_phase(i)))).collect();
+            run_clients(specs, dir, None, Some(&mut daemon), budget).map_err(with_log)
         }
         (ClientKind::Rust, WakeMode::BusyPoll) => {
             // Two spinning servers would starve everything on a small machine: the floor
             // (and the in-process STAC) first, then the daemon, each alone.
             let floor = {
                 let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
-                let clients = (0..case.clients)
-                    .map(|i| spawn_client(ClientKind::Rust, plan(i, false, true, i == 0, client_phase(i)), dir, None))
-                    .collect::<Result<Vec<_>>>()?;
-                run_clients(clients, None, budget)?
+                let specs = (0..case.clients)
+                    .map(|i| (ClientKind::Rust, plan(i, false, true, i == 0, client_phase(i))))
+                    .collect();
+                run_clients(specs, dir, None, None, budget)?
             };
             let mut daemon = start_daemon()?;
-            let clients = (0..case.clients)
-                .map(|i| spawn_client(ClientKind::Rust, plan(i, true, false, false, client_phase(i)), dir, None))
-                .collect::<Result<Vec<_>>>()?;
-            let mut merged = run_clients(clients, Some(&mut daemon), budget).map_err(with_log)?;
+            let specs =
+                (0..case.clients).map(|i| (ClientKind::Rust, plan(i, true, false, false, client_phase(i)))).collect();
+            let mut merged = run_clients(specs, dir, None, Some(&mut daemon), budget).map_err(with_log)?;
             merged.samples.floor_us = floor.samples.floor_us;
             merged.samples.in_process_us = floor.samples.in_process_us;
             Ok(merged)
@@ -319,11 +328,11 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
             let _echo = processes::start_echo(&prefix, wake, 2)?;
             // The Python client checks; a Rust process measures the bare-iceoryx2 floor beside
             // it at the same cadence, half a slot later.
-            let clients = vec![
-                spawn_client(ClientKind::Python, plan(0, true, false, false, 0.0), dir, python)?,
-                spawn_client(ClientKind::Rust, plan(1, false, true, false, 0.5), dir, None)?,
+            let specs = vec![
+                (ClientKind::Python, plan(0, true, false, false, 0.0)),
+                (ClientKind::Rust, plan(1, false, true, false, 0.5)),
             ];
-            run_clients(clients, Some(&mut daemon), budget).map_err(with_log)
+            run_clients(specs, dir, python, Some(&mut daemon), budget).map_err(with_log)
         }
     }
 }
@@ -412,9 +421,12 @@ pub fn run(options: &Options) -> Result<Report> {
                 .iter()
                 .map(|n| Ok((BenchConfig::by_name(n)?, pools[n].clone())))
                 .collect::<Result<_>>()?;
-            let n = if options.quick { 10 } else { 200 };
-            eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries per config)");
-            match python::sklearn_in_process(py, work.path(), &jobs, n)? {
+            let (n, budget) = if options.quick { (10, 1.5) } else { (200, 20.0) };
+            eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries or {budget} s per config)");
+            let started = Instant::now();
+            let times = python::sklearn_in_process(py, work.path(), &jobs, n, budget)?;
+            eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
+            match times {
                 Ok(times) => sklearn = Some(times),
                 Err(skip) => notes.push(format!("Python alternative skipped: {skip}")),
             }
@@ -463,6 +475,7 @@ pub fn run(options: &Options) -> Result<Report> {
             ClientKind::Python => sklearn.as_ref().and_then(|m| m.get(&case.config.name)).map(Vec::as_slice),
             ClientKind::Rust => None,
         };
+        let started = Instant::now();
         let (merged, note) = match run_case(case, options, &pools[&case.config.name], &dir, interpreter.as_deref().ok())
         {
             Ok(m) => (m, None),
@@ -471,6 +484,7 @@ pub fn run(options: &Options) -> Result<Report> {
                 (Merged::default(), Some(format!("failed: {e:#}")))
             }
         };
+        eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
         let run = summarise(case, &merged, in_process, note);
         panels.push(panel(&run, &merged, in_process));
         runs.push(run);
