@@ -69,10 +69,12 @@ def in_process(jobs_path, out_path):
         kept = job["kept"]
         pool = np.fromfile(job["pool"], dtype=np.float32).reshape(POOL_LEN, b, h, a)
         times = []
-        budget_end = time.perf_counter() + job["budget_s"]
+        budget_end = float("inf")
         for q in range(job["queries"] + 1):
-            if q > 3 and time.perf_counter() > budget_end:
-                break  # slow configs stop at the time budget (at least 3 measured queries)
+            if q == 1:
+                budget_end = time.perf_counter() + job["budget_s"]  # counted from after the warm-up
+            if q > 1 and time.perf_counter() > budget_end:
+                break  # slow configs stop at the time budget (at least one measured query)
             prev, curr = pool[q % POOL_LEN], pool[(q + 1) % POOL_LEN]
             t = time.perf_counter_ns()
             # What a user computes per query: overlaps of the two batches, then the distances.

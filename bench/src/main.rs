@@ -24,9 +24,10 @@ struct Args {
     /// Configs to run (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "pusht,close_box,push_chair,vla_stress")]
     configs: Vec<String>,
-    /// Concurrent client processes at the paced rate; counts above 1 run on pusht.
-    #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
-    clients: Vec<usize>,
+    /// Concurrent client processes at the paced rate; counts above 1 run on pusht
+    /// [default: 1,8,64; with --quick 1,8].
+    #[arg(long, value_delimiter = ',')]
+    clients: Option<Vec<usize>>,
     /// Wake-up mode of the daemon and the echo (`default`: event, plus one busy-poll pusht
     /// case in the full run).
     #[arg(long, value_enum, default_value = "default")]
@@ -102,7 +103,7 @@ fn main() -> Result<()> {
             let options = Options {
                 quick: args.quick,
                 configs: args.configs,
-                clients: args.clients,
+                clients: args.clients.unwrap_or_else(|| if args.quick { vec![1, 8] } else { vec![1, 8, 64] }),
                 wake: args.wake,
                 queries: args.queries,
                 episodes: args.episodes,

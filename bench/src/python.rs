@@ -66,7 +66,7 @@ struct Job {
 }
 
 /// Times the authors' STAC (NumPy + scikit-learn) on each config's pool, back to back: `queries`
-/// per config, or fewer (at least 3) once `budget_s` seconds are spent on it.
+/// per config, or fewer (at least one) once `budget_s` seconds are spent on it.
 /// `Err(note)` when NumPy or scikit-learn is missing.
 pub fn sklearn_in_process(
     python: &Path,

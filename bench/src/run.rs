@@ -191,6 +191,7 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
 struct Merged {
     samples: ClientSamples,
     cpu_percent: Option<f64>,
+    note: Option<String>,
 }
 
 impl Merged {
@@ -250,16 +251,30 @@ fn run_clients(
     for c in &mut clients {
         c.process.go()?;
     }
+    // A client that fails is left out (and counted in the note); the others still count.
+    let mut failures = Vec::new();
     for c in &mut clients {
-        c.process.finish(budget)?;
+        if let Err(e) = c.process.finish(budget) {
+            failures.push(format!("{e:#}"));
+        }
     }
     let wall = start.elapsed().as_secs_f64();
+    if failures.len() == clients.len() {
+        bail!("every client failed; first: {}", failures[0]);
+    }
     let mut merged = Merged::default();
+    if let Some(first) = failures.first() {
+        merged.note = Some(format!(
+            "{} of {} client processes failed and are left out (first: {first})",
+            failures.len(),
+            clients.len()
+        ));
+    }
     if let (Some(d), Some(before)) = (daemon.as_deref(), cpu_start) {
         let used = processes::cpu_seconds(d.pid())? - before;
         merged.cpu_percent = Some(100.0 * used / wall.max(1e-9));
     }
-    for c in clients {
+    for c in clients.into_iter().filter(|c| c.out.exists()) {
         let text = std::fs::read_to_string(&c.out).with_context(|| format!("reading {}", c.out.display()))?;
         merged.add(serde_json::from_str(&text).with_context(|| format!("parsing {}", c.out.display()))?);
     }
@@ -316,6 +331,7 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
             let specs =
                 (0..case.clients).map(|i| (ClientKind::Rust, plan(i, true, false, false, client_phase(i)))).collect();
             let mut merged = run_clients(specs, dir, None, Some(&mut daemon), budget).map_err(with_log)?;
+            merged.note = merged.note.or(floor.note);
             merged.samples.floor_us = floor.samples.floor_us;
             merged.samples.in_process_us = floor.samples.in_process_us;
             Ok(merged)
@@ -421,7 +437,7 @@ pub fn run(options: &Options) -> Result<Report> {
                 .iter()
                 .map(|n| Ok((BenchConfig::by_name(n)?, pools[n].clone())))
                 .collect::<Result<_>>()?;
-            let (n, budget) = if options.quick { (10, 1.5) } else { (200, 20.0) };
+            let (n, budget) = if options.quick { (5, 0.3) } else { (200, 20.0) };
             eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries or {budget} s per config)");
             let started = Instant::now();
             let times = python::sklearn_in_process(py, work.path(), &jobs, n, budget)?;
@@ -478,7 +494,10 @@ pub fn run(options: &Options) -> Result<Report> {
         let started = Instant::now();
         let (merged, note) = match run_case(case, options, &pools[&case.config.name], &dir, interpreter.as_deref().ok())
         {
-            Ok(m) => (m, None),
+            Ok(m) => {
+                let note = m.note.clone();
+                (m, note)
+            }
             Err(e) => {
                 eprintln!("sentinel-bench: case failed: {e:#}");
                 (Merged::default(), Some(format!("failed: {e:#}")))
