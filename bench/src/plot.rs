@@ -48,7 +48,7 @@ fn cdf(values: &[f64]) -> Vec<(f64, f64)> {
     if n == 0 {
         return Vec::new();
     }
-    let step = (n / POINTS).max(1);
+    let step = n.div_ceil(POINTS).max(1);
     let mut pts: Vec<(f64, f64)> = (0..n).step_by(step).map(|i| (sorted[i], (i + 1) as f64 / n as f64)).collect();
     pts.push((sorted[n - 1], 1.0));
     pts
