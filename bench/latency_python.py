@@ -70,7 +70,8 @@ def in_process(jobs_path, out_path):
         pool = np.fromfile(job["pool"], dtype=np.float32).reshape(POOL_LEN, b, h, a)
         times = []
         budget_end = float("inf")
-        for q in range(job["queries"] + 1):
+        first = 0 if job["warmup"] else 1
+        for q in range(first, job["queries"] + 1):
             if q == 1:
                 budget_end = time.perf_counter() + job["budget_s"]  # counted from after the warm-up
             if q > 1 and time.perf_counter() > budget_end:

@@ -63,10 +63,12 @@ struct Job {
     bw: serde_json::Value,
     queries: usize,
     budget_s: f64,
+    warmup: bool,
 }
 
 /// Times the authors' STAC (NumPy + scikit-learn) on each config's pool, back to back: `queries`
 /// per config, or fewer (at least one) once `budget_s` seconds are spent on it.
+/// One unrecorded warm-up call per config first if `warmup`.
 /// `Err(note)` when NumPy or scikit-learn is missing.
 pub fn sklearn_in_process(
     python: &Path,
@@ -74,6 +76,7 @@ pub fn sklearn_in_process(
     configs: &[(BenchConfig, PathBuf)],
     queries: usize,
     budget_s: f64,
+    warmup: bool,
 ) -> Result<Result<BTreeMap<String, Vec<f64>>, String>> {
     let mut jobs = Vec::new();
     for (config, pool) in configs {
@@ -92,6 +95,7 @@ pub fn sklearn_in_process(
             bw: value(bw),
             queries,
             budget_s,
+            warmup,
         });
     }
     let jobs_path = dir.join("sklearn-jobs.json");

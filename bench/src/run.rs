@@ -440,7 +440,8 @@ pub fn run(options: &Options) -> Result<Report> {
             let (n, budget) = if options.quick { (5, 0.3) } else { (200, 20.0) };
             eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries or {budget} s per config)");
             let started = Instant::now();
-            let times = python::sklearn_in_process(py, work.path(), &jobs, n, budget)?;
+            // The quick run skips the warm-up call: one query of the VLA case takes seconds.
+            let times = python::sklearn_in_process(py, work.path(), &jobs, n, budget, !options.quick)?;
             eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
             match times {
                 Ok(times) => sklearn = Some(times),
