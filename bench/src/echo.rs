@@ -252,6 +252,13 @@ impl EchoClient {
                 return Ok(start.elapsed());
             }
             if !pending.is_connected() {
+                // The server lets go of a request right after answering it: the reply may have
+                // landed between the receive above and this check (read it once more).
+                if let Some(reply) = pending.receive().map_err(ipc("receiving an echo reply"))? {
+                    let verdict: Verdict = *reply.payload();
+                    std::hint::black_box(verdict);
+                    return Ok(start.elapsed());
+                }
                 bail!("the echo server dropped request {} without answering", self.seq - 1);
             }
             let now = Instant::now();
