@@ -162,8 +162,10 @@ def client(plan_path):
                     if delay > 0:
                         time.sleep(delay)
                 check_once(ep, pool[(q + e) % POOL_LEN], samples)
-    with open(plan["out"], "w") as f:
-        json.dump(samples, f)
+        # Written before the episodes end (leaving the block), like the Rust client.
+        with open(plan["out"], "w") as f:
+            json.dump(samples, f)
+        print("DONE", flush=True)
     return 0
 
 

@@ -162,10 +162,14 @@ pub fn run_client_process(plan_path: &std::path::Path) -> Result<()> {
     for r in 0..state.plan.queries {
         state.round(r, warmup + r, timetable.as_ref(), true)?;
     }
+    // The samples go out before the episodes end: ending is not measured, and a lost END
+    // (see docs/latency.md) must not lose the measurements.
+    let out = serde_json::to_string(&state.samples)?;
+    std::fs::write(&state.plan.out, out).with_context(|| format!("writing {}", state.plan.out.display()))?;
+    println!("DONE");
+    std::io::stdout().flush()?;
     for episode in &mut state.episodes {
         episode.end(None).context("ending an episode")?;
     }
-    let out = serde_json::to_string(&state.samples)?;
-    std::fs::write(&state.plan.out, out).with_context(|| format!("writing {}", state.plan.out.display()))?;
     Ok(())
 }

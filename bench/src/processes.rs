@@ -1,7 +1,7 @@
 //! Child processes of the harness: the real `sentineld` (own config, unique prefix), the echo
 //! server, and the client processes; their start handshake, CPU time and shutdown.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Lines, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -120,13 +120,17 @@ pub fn start_echo(prefix: &str, wake: WakeMode, max_clients: usize) -> Result<Ma
 }
 
 fn wait_ready(stdout: ChildStdout, process: &mut Managed) -> Result<()> {
-    for line in BufReader::new(stdout).lines() {
-        if line?.trim() == "READY" {
+    wait_line(&mut BufReader::new(stdout).lines(), process, "READY")
+}
+
+fn wait_line(lines: &mut Lines<BufReader<ChildStdout>>, process: &mut Managed, want: &str) -> Result<()> {
+    for line in lines {
+        if line?.trim() == want {
             return Ok(());
         }
     }
     process.ensure_running()?;
-    bail!("{} closed its output before READY", process.what)
+    bail!("{} closed its output before {want}", process.what)
 }
 
 /// A client process waiting for the start line.
@@ -134,7 +138,7 @@ pub struct ClientProcess {
     /// The process.
     pub process: Managed,
     stdin: Option<ChildStdin>,
-    stdout: Option<ChildStdout>,
+    stdout: Option<Lines<BufReader<ChildStdout>>>,
 }
 
 impl ClientProcess {
@@ -148,14 +152,20 @@ impl ClientProcess {
             .spawn()
             .with_context(|| format!("starting {what}"))?;
         let stdin = child.stdin.take();
-        let stdout = child.stdout.take();
+        let stdout = child.stdout.take().map(|s| BufReader::new(s).lines());
         Ok(ClientProcess { process: Managed { child, what }, stdin, stdout })
     }
 
-    /// Waits for READY.
+    /// Waits for READY (set up and warmed up).
     pub fn wait_ready(&mut self) -> Result<()> {
-        let stdout = self.stdout.take().context("client output already read")?;
-        wait_ready(stdout, &mut self.process)
+        let lines = self.stdout.as_mut().context("client output closed")?;
+        wait_line(lines, &mut self.process, "READY")
+    }
+
+    /// Waits for DONE (measured part over, samples written).
+    pub fn wait_done(&mut self) -> Result<()> {
+        let lines = self.stdout.as_mut().context("client output closed")?;
+        wait_line(lines, &mut self.process, "DONE")
     }
 
     /// Writes the start line.

@@ -251,30 +251,39 @@ fn run_clients(
     for c in &mut clients {
         c.process.go()?;
     }
-    // A client that fails is left out (and counted in the note); the others still count.
+    // The measured part ends when every client said DONE (or failed); ending the episodes
+    // and leaving are not part of it. A client that fails before DONE is left out, one that
+    // fails after it (a lost END) keeps its samples; both are counted in the note.
+    let mut done = vec![false; clients.len()];
+    for (c, d) in clients.iter_mut().zip(&mut done) {
+        *d = c.process.wait_done().is_ok();
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let cpu_end = daemon.as_deref().map(|d| processes::cpu_seconds(d.pid())).transpose()?;
     let mut failures = Vec::new();
     for c in &mut clients {
         if let Err(e) = c.process.finish(budget) {
             failures.push(format!("{e:#}"));
         }
     }
-    let wall = start.elapsed().as_secs_f64();
-    if failures.len() == clients.len() {
-        bail!("every client failed; first: {}", failures[0]);
+    let measured = done.iter().filter(|d| **d).count();
+    if measured == 0 {
+        bail!("no client finished its measured part; first failure: {}", failures.first().map_or("-", |f| f.as_str()));
     }
     let mut merged = Merged::default();
     if let Some(first) = failures.first() {
         merged.note = Some(format!(
-            "{} of {} client processes failed and are left out (first: {first})",
+            "{} of {} client processes failed, {} of them before the end of the measured part \
+             (left out), the others afterwards (kept); first: {first}",
             failures.len(),
-            clients.len()
+            clients.len(),
+            clients.len() - measured
         ));
     }
-    if let (Some(d), Some(before)) = (daemon.as_deref(), cpu_start) {
-        let used = processes::cpu_seconds(d.pid())? - before;
-        merged.cpu_percent = Some(100.0 * used / wall.max(1e-9));
+    if let (Some(after), Some(before)) = (cpu_end, cpu_start) {
+        merged.cpu_percent = Some(100.0 * (after - before) / wall.max(1e-9));
     }
-    for c in clients.into_iter().filter(|c| c.out.exists()) {
+    for (c, _) in clients.into_iter().zip(done).filter(|(_, d)| *d) {
         let text = std::fs::read_to_string(&c.out).with_context(|| format!("reading {}", c.out.display()))?;
         merged.add(serde_json::from_str(&text).with_context(|| format!("parsing {}", c.out.display()))?);
     }
