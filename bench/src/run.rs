@@ -551,6 +551,9 @@ pub fn run(options: &Options) -> Result<Report> {
     }
     std::fs::write(&options.out, serde_json::to_string_pretty(&report)? + "\n")
         .with_context(|| format!("writing {}", options.out.display()))?;
+    let markdown = options.out.with_extension("md");
+    std::fs::write(&markdown, report::markdown_table(&report.runs))
+        .with_context(|| format!("writing {}", markdown.display()))?;
     println!("{}", report::table(&report.runs));
     println!("All times in microseconds. added = rtt - floor, percentile by percentile (difference of percentiles).");
     println!(
@@ -565,7 +568,7 @@ pub fn run(options: &Options) -> Result<Report> {
         println!("note: {note}");
     }
     println!("\nTargets (shown, never asserted):\n{}", report::targets_text(&report.targets));
-    println!("JSON: {}", options.out.display());
+    println!("JSON: {}; Markdown table: {}", options.out.display(), markdown.display());
     if options.plot {
         let stem = options.out.file_stem().and_then(|s| s.to_str()).unwrap_or("latency");
         for ext in ["svg", "png"] {
