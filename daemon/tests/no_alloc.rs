@@ -1,8 +1,8 @@
 //! The check path allocates nothing of its own: the daemon's event-loop body serves checks
 //! (validation, distances, baselines, verdict, keeping the previous request) under an
 //! allocation counter that attributes each allocation by its backtrace. Allocations inside
-//! iceoryx2 (an `Arc` per received request and per response in 0.10) and matrixmultiply
-//! (packing buffers per SGEMM call) are counted and reported, not ours to remove here.
+//! iceoryx2 (an `Arc` per received request and per response in 0.10) are counted and
+//! reported, not ours to remove here; the STAC kernels count as ours.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -30,7 +30,7 @@ fn attribute() {
         bt.lines().filter(|l| l.trim_start().chars().next().is_some_and(|c| c.is_ascii_digit())).collect();
     // Frames up to the daemon's own code: is the allocating call inside a dependency?
     let upto = frames.iter().position(|l| l.contains("sentineld::")).unwrap_or(frames.len());
-    if frames[..upto].iter().any(|l| l.contains("iceoryx2") || l.contains("matrixmultiply::")) {
+    if frames[..upto].iter().any(|l| l.contains("iceoryx2")) {
         FOREIGN.with(|f| f.set(f.get() + 1));
     } else {
         ALLOCATIONS.with(|a| a.set(a.get() + 1));
@@ -156,7 +156,7 @@ fn serving_a_check_allocates_nothing_of_its_own() {
         assert_eq!((verdict.error, verdict.query_index), (0, q));
         counts.push(allocations);
     }
-    eprintln!("allocations per check inside iceoryx2 / matrixmultiply: {foreign:?}");
+    eprintln!("allocations per check inside iceoryx2: {foreign:?}");
     let first_ours = OURS.with(|o| o.borrow().first().cloned()).unwrap_or_default();
     // The first check may set up state for the new client; afterwards nothing of ours.
     assert!(counts[1..].iter().all(|&n| n == 0), "our allocations per check: {counts:?}\n{first_ours}");
