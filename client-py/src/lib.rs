@@ -1,0 +1,30 @@
+//! `sentinel._native`: the Rust half of the `sentinel` Python package.
+//!
+//! The online part wraps `sentinel-client` (connection, episodes, checks written straight into
+//! iceoryx2 shared memory, exposed to Python as numpy views that are invalidated when their
+//! loan ends); the offline part wraps `sentinel-core` (STAC of one pair of batches, scoring of
+//! a recorded episode). The pure-Python package `sentinel` on top gives the public API, the
+//! exceptions and the type stubs.
+
+mod errors;
+mod loan;
+mod offline;
+mod online;
+
+use pyo3::prelude::*;
+
+/// The native module; import `sentinel`, not this.
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<online::NativeMonitor>()?;
+    m.add_class::<online::NativeEpisode>()?;
+    m.add_class::<loan::Loan>()?;
+    m.add_function(wrap_pyfunction!(offline::stac, m)?)?;
+    m.add_function(wrap_pyfunction!(offline::score_episode, m)?)?;
+    m.add_function(wrap_pyfunction!(online::daemon_status, m)?)?;
+    m.add("PROTOCOL_VERSION", sentinel_client::wire::PROTOCOL_VERSION)?;
+    m.add("MAX_DETECTORS", sentinel_client::wire::MAX_DETECTORS)?;
+    m.add("DETECTOR_NAMES", sentinel_client::wire::detector::FIXED_NAMES.to_vec())?;
+    m.add("SCALAR_BASE", sentinel_client::wire::detector::SCALAR_BASE)?;
+    Ok(())
+}
