@@ -9,8 +9,8 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
 python="${PYTHON:-python3}"
-# Pinned versions with CPython 3.11 wheels.
-pins=(numpy==2.3.5 scikit-learn==1.7.2 pytest==8.4.2)
+# Pinned versions with CPython 3.11 wheels (maturin builds the client-py extension).
+pins=(numpy==2.3.5 scikit-learn==1.7.2 pytest==8.4.2 maturin==1.16.0)
 stamp="$venv/.sentinel-pins"
 want="${pins[*]}"
 

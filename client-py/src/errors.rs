@@ -27,7 +27,11 @@ pub fn client_error(err: ClientError) -> PyErr {
             | ErrorCode::NonFinite
             | ErrorCode::LimitExceeded
             | ErrorCode::BadRequest => InvalidInput::new_err(text),
-            ErrorCode::UnknownEpisode | ErrorCode::EpisodeEnded => EpisodeEnded::new_err(text),
+            ErrorCode::EpisodeEnded => EpisodeEnded::new_err(text),
+            // Episode ids are unique per daemon start: an unknown one means the daemon restarted.
+            ErrorCode::UnknownEpisode => MonitorUnavailable::new_err(format!(
+                "{text} (sentineld restarted: connect again and begin a new episode)"
+            )),
             ErrorCode::ShuttingDown => MonitorUnavailable::new_err(text),
             ErrorCode::ProtocolVersion => ProtocolMismatch::new_err(text),
             _ => Rejected::new_err((text, code.name())),

@@ -16,11 +16,15 @@ use pyo3::prelude::*;
 /// The native module; import `sentinel`, not this.
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // iceoryx2 warns on stderr about its missing config file at every connect; inside someone
+    // else's Python process only errors belong there (IOX2_LOG_LEVEL still overrides).
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     m.add_class::<online::NativeMonitor>()?;
     m.add_class::<online::NativeEpisode>()?;
     m.add_class::<loan::Loan>()?;
     m.add_function(wrap_pyfunction!(offline::stac, m)?)?;
     m.add_function(wrap_pyfunction!(offline::score_episode, m)?)?;
+    m.add_function(wrap_pyfunction!(offline::task_preset, m)?)?;
     m.add_function(wrap_pyfunction!(online::daemon_status, m)?)?;
     m.add("PROTOCOL_VERSION", sentinel_client::wire::PROTOCOL_VERSION)?;
     m.add("MAX_DETECTORS", sentinel_client::wire::MAX_DETECTORS)?;

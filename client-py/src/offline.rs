@@ -111,3 +111,16 @@ pub fn score_episode<'py>(
     out.set_item("scores", cumulative)?;
     Ok(out)
 }
+
+/// The shape settings of a built-in task preset (`pusht`, `close_box`, `push_chair`), or `None`.
+#[pyfunction]
+pub fn task_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyDict>>> {
+    let Ok(task) = sentinel_core::task::TaskConfig::preset(name) else { return Ok(None) };
+    let out = PyDict::new(py);
+    out.set_item("h", task.h)?;
+    out.set_item("k", task.k)?;
+    out.set_item("action_dim", task.action_dim)?;
+    out.set_item("batch", task.batch)?;
+    out.set_item("rate_hz", task.rate_hz)?;
+    Ok(Some(out))
+}
