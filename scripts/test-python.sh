@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Builds the `sentinel` Python extension (client-py) into the repository's .venv, builds the
+# binaries the tests start (sentineld, sentinel), and runs the Python test suites:
+# client-py/tests (the Python client against a real sentineld and the NumPy reference) and
+# tests/python (the offline tools against NumPy).
+#   scripts/test-python.sh                   # everything
+#   scripts/test-python.sh -k offline -x     # extra arguments go to pytest
+# SENTINEL_PY_PROFILE=release builds the extension optimised (default: dev, sharing
+# target/debug with cargo test). SENTINELD_BIN / SENTINEL_BIN point the tests at other binaries.
+set -euo pipefail
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+python="$("$root/scripts/python-env.sh" | tail -n 1)"
+venv="$root/.venv"
+
+if [[ -z "${SENTINELD_BIN:-}" || -z "${SENTINEL_BIN:-}" ]]; then
+    cargo build --quiet -p sentineld --bin sentineld -p sentinel-core --bin sentinel
+fi
+
+profile="${SENTINEL_PY_PROFILE:-dev}"
+flags=()
+[[ "$profile" == "release" ]] && flags+=(--release)
+# maturin develop installs into the venv named by VIRTUAL_ENV (an editable install: the package
+# sources under client-py/python plus the built _native extension).
+(cd "$root/client-py" && VIRTUAL_ENV="$venv" "$venv/bin/maturin" develop --quiet "${flags[@]}")
+
+suites=(client-py/tests)
+[[ -d tests/python ]] && suites+=(tests/python)
+exec "$python" -m pytest "${suites[@]}" "$@"
