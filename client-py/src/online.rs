@@ -152,8 +152,9 @@ pub struct NativeEpisode {
 impl NativeEpisode {
     /// Loans the next check's request from shared memory, with room for the executed chunk if
     /// `executed`.
-    fn loan(&self, executed: bool) -> PyResult<Loan> {
-        let buffer = lock(&self.inner).loan(executed).map_err(client_error)?;
+    fn loan(&self, py: Python<'_>, executed: bool) -> PyResult<Loan> {
+        // Detached: another thread may hold the episode while it waits for a verdict.
+        let buffer = py.detach(|| lock(&self.inner).loan(executed)).map_err(client_error)?;
         let s = &self.spec;
         Ok(Loan::new(
             buffer,
@@ -181,10 +182,10 @@ impl NativeEpisode {
     }
 
     /// Publishes a C-contiguous uint8 `[H, W, C]` frame taken at control `step` (one copy).
-    fn frame(&self, step: u64, pixels: PyReadonlyArray3<'_, u8>) -> PyResult<()> {
+    fn frame(&self, py: Python<'_>, step: u64, pixels: PyReadonlyArray3<'_, u8>) -> PyResult<()> {
         let shape = pixels.shape().to_vec();
         let data = pixels.as_slice().map_err(|_| invalid("frame must be C-contiguous"))?;
-        lock(&self.inner).frame(step, shape[0], shape[1], shape[2], data).map_err(client_error)
+        py.detach(|| lock(&self.inner).frame(step, shape[0], shape[1], shape[2], data)).map_err(client_error)
     }
 
     /// Ends the episode with its success label (`None`: unknown).
@@ -201,8 +202,8 @@ impl NativeEpisode {
 
     /// The index the next check carries.
     #[getter]
-    fn next_query(&self) -> u64 {
-        lock(&self.inner).next_query()
+    fn next_query(&self, py: Python<'_>) -> u64 {
+        py.detach(|| lock(&self.inner).next_query())
     }
 
     /// Whether the daemon has no calibration for the task (scores only, never an alarm).
@@ -213,8 +214,8 @@ impl NativeEpisode {
 
     /// Whether `end` was called.
     #[getter]
-    fn ended(&self) -> bool {
-        lock(&self.inner).is_ended()
+    fn ended(&self, py: Python<'_>) -> bool {
+        py.detach(|| lock(&self.inner).is_ended())
     }
 
     /// `(B, h, A)`.
