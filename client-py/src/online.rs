@@ -2,14 +2,14 @@
 //! released and ends within the connection's timeout.
 
 use std::sync::{Mutex, MutexGuard};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use sentinel_client::{ConnectOptions, Episode, EpisodeSpec, Monitor, Verdict, query_status};
+use sentinel_client::{CheckBuffer, ClientError, ConnectOptions, Episode, EpisodeSpec, Monitor, Verdict, query_status};
 
-use crate::errors::{client_error, invalid};
+use crate::errors::{SentinelError, client_error, invalid};
 use crate::loan::Loan;
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -148,13 +148,40 @@ pub struct NativeEpisode {
     uncalibrated: bool,
 }
 
+impl NativeEpisode {
+    /// Loans a request, waiting up to the timeout while the connection's loans (the daemon
+    /// allows [`MAX_LOANS_PER_CONNECTION`]) are all taken by other threads' checks in flight.
+    fn loan_waiting(&self, executed: bool) -> PyResult<CheckBuffer> {
+        let deadline = Instant::now() + self.monitor.options().timeout;
+        loop {
+            let loaned = lock(&self.inner).loan(executed); // not locked while sleeping
+            match loaned {
+                Err(ClientError::Ipc { detail, .. }) if detail.contains("ExceedsMaxLoans") => {
+                    if Instant::now() >= deadline {
+                        return Err(SentinelError::new_err(format!(
+                            "every check request of this connection is loaned out (sentineld allows \
+                             {MAX_LOANS_PER_CONNECTION} at once): check or release the other loans, or use one \
+                             sentinel.connect() per thread"
+                        )));
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                other => return other.map_err(client_error),
+            }
+        }
+    }
+}
+
+/// Check requests one connection may hold loaned at once (the daemon's `max_loaned_requests`).
+const MAX_LOANS_PER_CONNECTION: usize = 2;
+
 #[pymethods]
 impl NativeEpisode {
     /// Loans the next check's request from shared memory, with room for the executed chunk if
     /// `executed`.
     fn loan(&self, py: Python<'_>, executed: bool) -> PyResult<Loan> {
         // Detached: another thread may hold the episode while it waits for a verdict.
-        let buffer = py.detach(|| lock(&self.inner).loan(executed)).map_err(client_error)?;
+        let buffer = py.detach(|| self.loan_waiting(executed))?;
         let s = &self.spec;
         Ok(Loan::new(
             buffer,

@@ -222,3 +222,18 @@ def test_many_episodes_in_a_row_leak_no_shared_memory_fds_or_memory(daemon):
     status = sentinel.daemon_status(daemon.prefix)
     assert status["open_episodes"] == 0 and status["episodes_begun"] == 220
     mon.close()
+
+
+def test_too_many_loans_on_one_connection_fail_clearly_within_the_timeout(daemon):
+    with daemon.connect(timeout_s=0.5) as mon:
+        eps = [mon.episode("loans", h=H, k=K, batch=B, action_dim=A) for _ in range(3)]
+        held = [eps[0].loan(), eps[1].loan()]
+        start = time.monotonic()
+        with pytest.raises(sentinel.SentinelError, match="allows 2 at once.*one sentinel.connect\\(\\) per thread"):
+            eps[2].loan()
+        assert time.monotonic() - start < 0.5 + 1.0
+        np.copyto(held[0], good())
+        eps[0].check(held[0])  # frees one
+        assert eps[2].loan().shape == (B, H, A)
+        for ep in eps:
+            ep.end()
