@@ -118,10 +118,23 @@ def test_other_arrays_are_copied_once_and_converted(daemon):
     close([v.values["output_variance"] for v in verdicts], want["output_variance"], "variance of copied inputs")
 
 
+def shm_file_of(address: int) -> str:
+    """The file mapped at `address` in this process ("" if anonymous)."""
+    with open("/proc/self/maps") as f:
+        for line in f:
+            fields = line.split()
+            lo, hi = (int(x, 16) for x in fields[0].split("-"))
+            if lo <= address < hi:
+                return fields[5] if len(fields) > 5 else ""
+    raise AssertionError(f"{address:#x} is not mapped")
+
+
 def test_loaned_view_cannot_be_used_after_its_loan_ended(daemon):
     with daemon.connect() as mon, mon.episode("views", h=H, k=K, batch=B, action_dim=A) as ep:
         buf = ep.loan()
         assert isinstance(buf.base, sentinel._native.Loan)
+        assert shm_file_of(buf.ctypes.data).startswith("/dev/shm/"), "the view lies in shared memory"
+        assert shm_file_of(buf.ctypes.data + buf.nbytes - 1) == shm_file_of(buf.ctypes.data)
         buf[:] = 1.0
         ep.check(buf)
         # The old view is now empty and read-only: no read or write reaches the daemon's memory.

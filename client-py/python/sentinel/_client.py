@@ -207,9 +207,13 @@ class Episode:
             loan = self._native.loan(want_exec)
             np.copyto(loan.batch, arr, casting="unsafe")
         if exec_arr is not None:
-            np.copyto(loan.executed, exec_arr, casting="unsafe")
+            room = loan.executed
+            assert room is not None, "loaned with room for the executed chunk"
+            np.copyto(room, exec_arr, casting="unsafe")
         if scalar_arr is not None:
-            np.copyto(loan.scalars, scalar_arr, casting="unsafe")
+            slots = loan.scalars
+            assert slots is not None, "the episode has scalars"
+            np.copyto(slots, scalar_arr, casting="unsafe")
         self._loan = None
         self._with_executed = want_exec
         raw = self._native.check(loan)
@@ -297,10 +301,12 @@ class Episode:
             extra = [n for n in scalars if n not in names]
             if missing or extra:
                 raise InvalidInput(f"scalars must name exactly {list(names)}; missing {missing}, unknown {extra}")
-            values = [scalars[n] for n in names]
+            arr = np.asarray([scalars[n] for n in names])
         else:
-            values = list(np.asarray(scalars).reshape(-1)) if np.ndim(scalars) else [scalars]
-        arr = np.asarray(values)
+            arr = np.asarray(scalars)
+            if arr.ndim > 1:
+                raise InvalidInput(f"scalars must be a mapping or a flat sequence, got shape {arr.shape}")
+            arr = arr.reshape(-1)
         _check_numeric(arr, "scalars")
         if arr.shape != (len(names),):
             raise InvalidInput(f"got {arr.size} scalars, expected {len(names)} ({list(names)})")
@@ -351,7 +357,7 @@ class Monitor:
         (samples per query B) and `action_dim` default to the task's built-in preset
         (``pusht``, ``close_box``, ``push_chair``); other tasks must give all four. `scalars`:
         names of per-query scalars sent with every check (detectors ``scalar_<name>``)."""
-        dims = {"h": h, "k": k, "batch": batch, "action_dim": action_dim}
+        dims: Dict[str, Any] = {"h": h, "k": k, "batch": batch, "action_dim": action_dim}
         if any(v is None for v in dims.values()):
             preset = _native.task_preset(task)
             if preset is None:
@@ -359,7 +365,7 @@ class Monitor:
                 raise InvalidInput(f"task {task!r} has no built-in preset; pass {', '.join(missing)}")
             dims = {n: preset[n] if v is None else v for n, v in dims.items()}
             if rate_hz is None:
-                rate_hz = preset["rate_hz"]
+                rate_hz = float(preset["rate_hz"])
         for n, v in dims.items():
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise InvalidInput(f"{n} must be a non-negative integer, got {v!r}")

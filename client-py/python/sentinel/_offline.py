@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, Dict, NamedTuple, Optional, Sequence, Union
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 
@@ -57,7 +57,7 @@ def _batch(x: Any, what: str) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def _mask(mask: Optional[Sequence[int]]) -> Optional[list]:
+def _mask(mask: Optional[Sequence[int]]) -> Optional[List[int]]:
     if mask is None:
         return None
     m = [int(i) for i in mask]
