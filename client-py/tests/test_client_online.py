@@ -242,3 +242,18 @@ def test_the_example_policy_loop_runs(daemon):
     assert lines[-1] == "alarm at query never"
     (folder,) = daemon.recorded("pusht")
     assert sentinel.score_episode(folder).queries == 6
+
+
+def test_the_latency_example_prints_its_table(daemon):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "latency.py"
+    out = subprocess.run([sys.executable, str(example), "--prefix", daemon.prefix, "--queries", "4"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = out.stdout.splitlines()[1:]
+    assert [r[:24].strip() for r in rows] == ["zero-copy, back to back", "copied, back to back", "zero-copy, 10 Hz",
+                                              "copied, 10 Hz"]
+    assert all(float(r.split()[-1]) > 0 for r in rows)
