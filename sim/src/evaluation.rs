@@ -1,0 +1,118 @@
+//! Calibration and evaluation of recorded rollouts with the core library (the same code
+//! `sentinel calibrate` / `sentinel evaluate` run, so the offline tools give the same table).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule};
+use sentinel_core::episode::Episode;
+use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
+use sentinel_core::score::{Detector, EpisodeScorer, EpisodeScores, ScoreOptions};
+use sentinel_core::task::TaskStac;
+
+use crate::daemon::TASK;
+
+/// One recorded, scored episode.
+pub struct ScoredEpisode {
+    /// Its folder.
+    pub path: PathBuf,
+    /// The split it belongs to.
+    pub split: String,
+    /// The success label.
+    pub success: bool,
+    /// Seconds per query (k / rate).
+    pub query_s: f64,
+    /// Offline scores.
+    pub scores: EpisodeScores,
+}
+
+/// The STAC settings of the pusher task (as given to the daemon).
+pub fn task_stac() -> TaskStac {
+    TaskStac { alarm: vec!["stac_mmd".into()], ..TaskStac::default() }
+}
+
+/// Loads and scores `dirs` (labelled episodes) with `stac`.
+pub fn score(dirs: &[(String, PathBuf)], stac: &TaskStac) -> Result<Vec<ScoredEpisode>> {
+    let options = ScoreOptions { settings: stac.settings(), mask: stac.mask.clone(), samples: None, seed: 0 };
+    let mut scorer = EpisodeScorer::new();
+    let mut out = Vec::with_capacity(dirs.len());
+    for (split, dir) in dirs {
+        let ep = Episode::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+        let Some(success) = ep.meta.success else { bail!("{} has no success label", dir.display()) };
+        let scores = scorer.score(&ep, &options).with_context(|| format!("scoring {}", dir.display()))?;
+        out.push(ScoredEpisode {
+            path: dir.clone(),
+            split: split.clone(),
+            success,
+            query_s: ep.meta.query_seconds(1) - ep.meta.query_seconds(0),
+            scores,
+        });
+    }
+    Ok(out)
+}
+
+/// Thresholds from the successful calibration episodes (the paper's conformal rule).
+pub fn calibrate(episodes: &[ScoredEpisode], delta: f64, stac: &TaskStac) -> Result<CalibrationFile> {
+    let ok: Vec<&ScoredEpisode> = episodes.iter().filter(|e| e.success).collect();
+    if ok.is_empty() {
+        bail!("no successful calibration episode");
+    }
+    let mut thresholds = BTreeMap::new();
+    for det in ok[0].scores.scores.keys() {
+        let terminal: Vec<f64> = ok.iter().map(|e| e.scores.terminal(det).unwrap_or(0.0)).collect();
+        let t = QuantileRule::Conformal.threshold(&terminal, delta)?;
+        thresholds.insert(det.to_string(), t.value);
+    }
+    Ok(CalibrationFile {
+        format: CALIBRATION_FORMAT.into(),
+        task: TASK.into(),
+        delta,
+        quantile: QuantileRule::Conformal,
+        episodes: ok.len(),
+        samples: None,
+        seed: None,
+        stac: stac.clone(),
+        thresholds,
+    })
+}
+
+/// The first alarm time (s) of `det` in `e`, if any.
+pub fn first_alarm_s(e: &ScoredEpisode, det: &Detector, cal: &CalibrationFile) -> Option<f64> {
+    let t = cal.threshold(&det.to_string())?;
+    e.scores.first_alarm(det, |v| cal.quantile.alarm(v, t)).map(|q| q as f64 * e.query_s)
+}
+
+/// Metrics of `det` over the episodes `filter` keeps.
+pub fn metrics<'a>(
+    episodes: impl IntoIterator<Item = &'a ScoredEpisode>,
+    det: &Detector,
+    cal: &CalibrationFile,
+) -> DetectionMetrics {
+    let outcomes: Vec<EpisodeOutcome> = episodes
+        .into_iter()
+        .map(|e| EpisodeOutcome { success: e.success, first_alarm_s: first_alarm_s(e, det, cal) })
+        .collect();
+    DetectionMetrics::from_outcomes(&outcomes)
+}
+
+/// The detectors the demo reports, in order.
+pub fn detectors() -> Vec<Detector> {
+    Detector::FIXED_NAMES.iter().map(|n| n.parse().expect("fixed names parse")).collect()
+}
+
+/// Moves a recorded episode folder into `dest_dir`, keeping its name.
+pub fn move_recording(src: &Path, dest_dir: &Path) -> Result<PathBuf> {
+    std::fs::create_dir_all(dest_dir).with_context(|| format!("creating {}", dest_dir.display()))?;
+    let dest = dest_dir.join(src.file_name().expect("recording has a name"));
+    if std::fs::rename(src, &dest).is_err() {
+        // Another file system: copy, then remove.
+        std::fs::create_dir_all(&dest)?;
+        for e in std::fs::read_dir(src)? {
+            let e = e?;
+            std::fs::copy(e.path(), dest.join(e.file_name()))?;
+        }
+        std::fs::remove_dir_all(src)?;
+    }
+    Ok(dest)
+}

@@ -1,0 +1,148 @@
+//! `sentinel-sim`: the MuJoCo pusher domain of Sentinel.
+//!
+//! - `sentinel-sim demo [--quick] [--json FILE] [--out DIR]`: the end-to-end demo;
+//! - `sentinel-sim train --seed S`: trains the diffusion policy on expert demonstrations;
+//! - `sentinel-sim expert`: the scripted expert's success rate per split;
+//! - `sentinel-sim daemon --config FILE`: runs sentineld's code (used when no `sentineld`
+//!   binary is found).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use sentinel_sim::demos::expert_episode;
+use sentinel_sim::env::PusherEnv;
+use sentinel_sim::expert::Side;
+use sentinel_sim::policy::DEFAULT_WEIGHTS;
+use sentinel_sim::split::Split;
+use sentinel_sim::{demo, train};
+
+/// Sentinel's MuJoCo domain: a planar pusher, a diffusion policy and the end-to-end demo.
+#[derive(Debug, Parser)]
+#[command(name = "sentinel-sim", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Calibrate on in-distribution rollouts, test under shifts, report detection metrics.
+    Demo {
+        /// Fewer episodes (M = 20 calibration, 10 test per split): a few minutes on 2 cores.
+        #[arg(long)]
+        quick: bool,
+        /// Write the JSON summary to FILE too.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+        /// Output folder: episodes, calibration.toml, plots, frame strips, demo.json.
+        #[arg(long, value_name = "DIR", default_value = "sentinel-demo-out")]
+        out: PathBuf,
+        /// Policy weights (safetensors).
+        #[arg(long, value_name = "FILE", default_value = DEFAULT_WEIGHTS)]
+        weights: PathBuf,
+        /// Successful calibration episodes M (overrides --quick's).
+        #[arg(long)]
+        calibration: Option<usize>,
+        /// Test episodes per split (overrides --quick's).
+        #[arg(long)]
+        test: Option<usize>,
+        /// Samples per query B.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+    },
+    /// Train the diffusion policy on expert demonstrations (deterministic for a seed).
+    Train {
+        /// Seed of the demonstrations, the initial weights and every draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Successful demonstrations.
+        #[arg(long, default_value_t = 200)]
+        demos: usize,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 6000)]
+        steps: usize,
+        /// Training pairs per step.
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Where to write the weights.
+        #[arg(long, default_value = DEFAULT_WEIGHTS)]
+        weights: PathBuf,
+        /// Where to write loss.csv and loss.png.
+        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/weights"))]
+        report: PathBuf,
+    },
+    /// The scripted expert's success rate per split.
+    Expert {
+        /// Starts per split.
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+    },
+    /// Run sentineld's daemon code with a config file.
+    #[command(hide = true)]
+    Daemon {
+        #[arg(long)]
+        config: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo { quick, json, out, weights, calibration, test, batch } => {
+            let mut cfg = demo::DemoConfig::new(quick, weights, out, json);
+            cfg.calibration = calibration.unwrap_or(cfg.calibration);
+            cfg.test = test.unwrap_or(cfg.test);
+            cfg.batch = batch;
+            demo::run(&cfg)?;
+        }
+        Command::Train { seed, demos, steps, batch, lr, weights, report } => {
+            let cfg = train::TrainConfig { seed, demos, steps, batch, lr, weights, report_dir: report };
+            let loss = train::train(&cfg)?;
+            println!("final loss {loss:.5}");
+        }
+        Command::Expert { episodes } => {
+            for split in Split::ALL {
+                let mut env = PusherEnv::new(split.params())?;
+                let (mut ok, mut left, mut steps) = (0, 0, 0);
+                for seed in 0..episodes {
+                    let d = expert_episode(&mut env, split, seed);
+                    if d.success {
+                        ok += 1;
+                        steps += d.actions.len();
+                        left += usize::from(d.side == Side::Left);
+                    }
+                }
+                println!(
+                    "{:<16} expert success {ok}/{episodes} ({left} via the left), mean {:.1} steps",
+                    split.name(),
+                    steps as f64 / ok.max(1) as f64
+                );
+            }
+        }
+        Command::Daemon { config } => {
+            let cfg = sentineld::config::DaemonConfig::load(&config)
+                .with_context(|| format!("loading {}", config.display()))?;
+            let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+                .or_else(|_| tracing_subscriber::EnvFilter::try_new(&cfg.log.filter))
+                .context("log filter")?;
+            tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+            let signals = sentineld::server::SignalFlags::install().context("installing signal handlers")?;
+            sentineld::server::run(cfg, signals).context("sentineld")?;
+        }
+    }
+    Ok(())
+}
