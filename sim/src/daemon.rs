@@ -157,6 +157,7 @@ fn find_sentineld() -> Option<PathBuf> {
             dirs.push(up);
         }
     }
-    let path_dirs: Vec<PathBuf> = std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
+    let path_dirs: Vec<PathBuf> =
+        std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
     dirs.into_iter().map(Path::to_path_buf).chain(path_dirs).map(|d| d.join("sentineld")).find(|p| p.is_file())
 }

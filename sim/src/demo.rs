@@ -81,8 +81,11 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
 
     let default_running = sentinel_client::query_status("sentinel", Duration::from_millis(200)).is_ok();
     let mut daemon = DaemonProcess::start(cfg.batch, &cfg.out.join(".recording"))?;
-    let monitor = Monitor::connect(ConnectOptions { timeout: Duration::from_secs(15), ..ConnectOptions::with_prefix(&daemon.prefix) })
-        .with_context(|| format!("connecting to the demo's sentineld; its log:\n{}", daemon.log()))?;
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(15),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .with_context(|| format!("connecting to the demo's sentineld; its log:\n{}", daemon.log()))?;
     println!(
         "sentineld: started {} pid {} on prefix {:?}{}",
         daemon.how,
@@ -121,7 +124,12 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let cal_path = cfg.out.join("calibration.toml");
     calibration.save(&cal_path)?;
     daemon.reload();
-    println!("calibrated (conformal, delta = {}, M = {}): wrote {}", cfg.delta, calibration.episodes, cal_path.display());
+    println!(
+        "calibrated (conformal, delta = {}, M = {}): wrote {}",
+        cfg.delta,
+        calibration.episodes,
+        cal_path.display()
+    );
     wait_calibrated(&monitor)?;
 
     // 2. Test rollouts, watched with alarms on.
@@ -159,9 +167,15 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let json_path = cfg.out.join("demo.json");
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)? + "\n")?;
     if let Some(p) = &cfg.json {
-        std::fs::write(p, serde_json::to_string_pretty(&json)? + "\n").with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&json)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
     }
-    println!("\nwrote {} (plots in {}, episodes in {})", json_path.display(), cfg.out.join("plots").display(), episodes_dir.display());
+    println!(
+        "\nwrote {} (plots in {}, episodes in {})",
+        json_path.display(),
+        cfg.out.join("plots").display(),
+        episodes_dir.display()
+    );
     println!(
         "re-score offline: sentinel evaluate --calibration {} {}",
         cal_path.display(),
@@ -207,7 +221,8 @@ fn live_offline_agreement(
     let mut agree = 0;
     let mut worst: f64 = 0.0;
     for (r, s) in live.iter().zip(scored) {
-        let offline_q = s.scores.first_alarm(&det, |v| cal.quantile.alarm(v, cal.threshold("stac_mmd").unwrap_or(f64::INFINITY)));
+        let offline_q =
+            s.scores.first_alarm(&det, |v| cal.quantile.alarm(v, cal.threshold("stac_mmd").unwrap_or(f64::INFINITY)));
         if offline_q == r.first_alarm {
             agree += 1;
         }
@@ -249,11 +264,8 @@ fn summary(
         }
         per_split.insert(split.name().into(), Value::Object(m));
     }
-    let thresholds: Map<String, Value> = cal
-        .thresholds
-        .iter()
-        .map(|(k, v)| (k.clone(), if v.is_finite() { json!(v) } else { json!("inf") }))
-        .collect();
+    let thresholds: Map<String, Value> =
+        cal.thresholds.iter().map(|(k, v)| (k.clone(), if v.is_finite() { json!(v) } else { json!("inf") })).collect();
     json!({
         "splits": splits,
         "detectors": detectors,

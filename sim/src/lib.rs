@@ -2,15 +2,15 @@
 //! scripted expert, a DDPM diffusion policy in candle, distribution shifts, rollouts through
 //! `sentineld`, and the end-to-end demo.
 
+pub mod daemon;
+pub mod demo;
+pub mod demos;
 pub mod env;
+pub mod evaluation;
 pub mod expert;
 pub mod model;
-pub mod split;
-pub mod demos;
 pub mod policy;
-pub mod train;
-pub mod daemon;
-pub mod rollout;
-pub mod evaluation;
-pub mod demo;
 pub mod report;
+pub mod rollout;
+pub mod split;
+pub mod train;

@@ -22,7 +22,12 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
     println!("\npolicy success rate per split");
     for split in Split::ALL {
         let s = &json["splits"][split.name()];
-        println!("  {:<16} {:>5.1}% of {} episodes", split.name(), 100.0 * s["success_rate"].as_f64().unwrap_or(0.0), s["episodes"]);
+        println!(
+            "  {:<16} {:>5.1}% of {} episodes",
+            split.name(),
+            100.0 * s["success_rate"].as_f64().unwrap_or(0.0),
+            s["episodes"]
+        );
     }
     println!(
         "\ndetectors (calibrated on {} successful in-distribution episodes, conformal, delta = {}; failure = positive)",
@@ -62,7 +67,9 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
     let a = &json["live_vs_offline"];
     println!(
         "live daemon alarms vs offline re-score: {} of {} episodes agree (largest terminal MMD difference {:.2e})",
-        a["alarms_agree"], a["episodes"], a["max_terminal_mmd_difference"].as_f64().unwrap_or(f64::NAN)
+        a["alarms_agree"],
+        a["episodes"],
+        a["max_terminal_mmd_difference"].as_f64().unwrap_or(f64::NAN)
     );
 }
 

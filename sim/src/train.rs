@@ -162,7 +162,12 @@ fn plot_loss(path: &Path, curve: &[(usize, f64)]) -> Result<()> {
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..x_max, (y_min * 0.9..y_max * 1.1).log_scale())
         .map_err(|e| anyhow!("{e:?}"))?;
-    chart.configure_mesh().x_desc("optimiser step").y_desc("loss (mean of 50 steps)").draw().map_err(|e| anyhow!("{e:?}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("optimiser step")
+        .y_desc("loss (mean of 50 steps)")
+        .draw()
+        .map_err(|e| anyhow!("{e:?}"))?;
     chart
         .draw_series(LineSeries::new(curve.iter().map(|&(s, l)| (s as f64, l)), RGBColor(31, 119, 180).stroke_width(2)))
         .map_err(|e| anyhow!("{e:?}"))?;

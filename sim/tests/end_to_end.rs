@@ -1,0 +1,54 @@
+//! A short end-to-end run: `sentinel-sim demo` with a real `sentineld` (a private prefix),
+//! a few policy rollouts, calibration, evaluation, the table and the JSON.
+
+use std::process::Command;
+
+#[test]
+fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
+    let out = tempfile::tempdir().unwrap();
+    let json_path = out.path().join("summary.json");
+    let output = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"))
+        .args(["demo", "--calibration", "2", "--test", "1", "--batch", "16", "--out"])
+        .arg(out.path())
+        .arg("--json")
+        .arg(&json_path)
+        .output()
+        .expect("sentinel-sim runs");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "demo failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains("sentineld: started"), "{stdout}");
+    assert!(stdout.contains("VLM: none configured"), "{stdout}");
+    for row in ["stac_mmd *", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance", "combined"] {
+        assert!(stdout.contains(row), "table lacks {row}:\n{stdout}");
+    }
+
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
+    for split in ["in_distribution", "large_object", "stuck_object"] {
+        assert_eq!(json["splits"][split]["episodes"], 1, "{json}");
+        let rate = json["splits"][split]["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate));
+    }
+    for det in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance"] {
+        let d = &json["detectors"][det];
+        for key in ["tpr", "tnr", "accuracy", "balanced_accuracy", "detection_time_s"] {
+            assert!(d.get(key).is_some(), "{det} lacks {key}: {json}");
+        }
+        let counted = ["tp", "fp", "tn", "fn"].iter().map(|k| d[k].as_u64().unwrap()).sum::<u64>();
+        assert_eq!(counted, 3, "every test episode is counted once for {det}");
+    }
+    // The daemon recorded every episode; the live alarms agree with the offline re-score.
+    assert_eq!(json["live_vs_offline"]["alarms_agree"], json["live_vs_offline"]["episodes"], "{json}");
+    assert!(json["live_vs_offline"]["max_terminal_mmd_difference"].as_f64().unwrap() < 1e-6, "{json}");
+    for split in ["calibration", "in_distribution", "large_object", "stuck_object"] {
+        let dir = out.path().join("episodes").join(split);
+        let n = std::fs::read_dir(&dir).map(|d| d.count()).unwrap_or(0);
+        assert!(n >= 1, "no recorded episode in {}", dir.display());
+    }
+    let ep = std::fs::read_dir(out.path().join("episodes/in_distribution")).unwrap().next().unwrap().unwrap().path();
+    let episode = sentinel_core::episode::Episode::load(&ep).unwrap();
+    assert_eq!((episode.meta.h, episode.meta.k, episode.meta.action_dim, episode.batch), (16, 8, 2, 16));
+    assert!(episode.executed.is_some(), "executed chunks are recorded");
+    assert!(out.path().join("calibration.toml").exists());
+    assert!(out.path().join("plots/stac_mmd.png").exists());
+}
