@@ -104,10 +104,15 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let mut cal_runs = 0;
     let mut seed = CALIBRATION_SEED;
     while cal_dirs.len() < cfg.calibration {
-        if cal_runs >= 4 * cfg.calibration {
-            bail!("only {} of {cal_runs} calibration rollouts succeeded", cal_dirs.len());
+        if cal_runs >= 3 * cfg.calibration {
+            println!(
+                "WARNING: only {} of {cal_runs} calibration rollouts succeeded; calibrating on those",
+                cal_dirs.len()
+            );
+            break;
         }
         let r = rollout.run(&monitor, &mut env, &mut renderer, &mut policy, Split::InDistribution, seed)?;
+        eprint!("\r  calibration rollout {:>3}: {} successes", cal_runs + 1, cal_dirs.len() + usize::from(r.success));
         let rec = daemon.recording_of(r.episode_id, Duration::from_secs(20))?;
         let dir = evaluation::move_recording(&rec, &episodes_dir.join("calibration"))?;
         if r.success {
@@ -116,8 +121,12 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
         cal_runs += 1;
         seed += 1;
     }
+    eprintln!();
     println!("  {} of {cal_runs} succeeded ({:.0}s)", cal_dirs.len(), t0.elapsed().as_secs_f64());
     let stac = evaluation::task_stac();
+    if cal_dirs.is_empty() {
+        bail!("no calibration rollout succeeded in {cal_runs} tries: the policy cannot be calibrated");
+    }
     let cal_scored = evaluation::score(&cal_dirs, &stac)?;
     let calibration = evaluation::calibrate(&cal_scored, cfg.delta, &stac)?;
     calibration.save(&daemon.calibration_dir().join(format!("{TASK}.toml")))?;

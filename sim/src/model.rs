@@ -39,9 +39,9 @@ impl Default for ModelParams {
     }
 }
 
-/// The MJCF text of the task with `params`: gravity off, the plane purely visual, every
-/// contact frictionless (condim 1) so the object moves along the line of centres when pushed
-/// and stops when not (the joint damping plays the table's friction).
+/// The MJCF text of the task with `params`: gravity off, the plane purely visual, the pusher
+/// grips the object by friction, every other contact is frictionless (condim 1), and the
+/// object stops when not pushed (the joint damping plays the table's friction).
 pub fn mjcf(params: &ModelParams) -> String {
     let ModelParams { object_radius: r, object_mass: m, object_damping: d } = *params;
     let [gx, gy] = GOAL;
@@ -76,6 +76,12 @@ pub fn mjcf(params: &ModelParams) -> String {
       <geom name="object" type="cylinder" size="{r} 0.02" mass="{m}" rgba="0.2 0.35 0.85 1"/>
     </body>
   </worldbody>
+  <contact>
+    <!-- The pusher grips the object (friction), so a push does not slide off its side during
+         an open-loop chunk; every other contact stays frictionless. -->
+    <exclude body1="pusher" body2="object"/>
+    <pair geom1="pusher" geom2="object" condim="3" friction="1.5 1.5 0.005 0.0001 0.0001"/>
+  </contact>
   <actuator>
     <position name="pusher_x" joint="pusher_x" kp="100" kv="14" ctrlrange="-{lim} {lim}" ctrllimited="true" forcerange="-{f} {f}" forcelimited="true"/>
     <position name="pusher_y" joint="pusher_y" kp="100" kv="14" ctrlrange="-{lim} {lim}" ctrllimited="true" forcerange="-{f} {f}" forcelimited="true"/>

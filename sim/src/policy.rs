@@ -275,7 +275,7 @@ impl DiffusionPolicy {
             let t = i * ratio;
             let ab = self.schedule.alpha_bar[t];
             let ab_prev = if i == 0 { 1.0 } else { self.schedule.alpha_bar[t - ratio] };
-            time_embedding(&vec![t; 1], &mut self.temb);
+            time_embedding(&[t], &mut self.temb);
             let temb = Tensor::from_slice(&self.temb, (1, TIME_EMB), &self.device)?.broadcast_as((batch, TIME_EMB))?;
             let eps = self.net.forward(&x, &obs, &temb.contiguous()?)?;
             let x0 = ((&x - (&eps * (1.0 - ab).sqrt())?)? / ab.sqrt())?.clamp(-1.2f32, 1.2f32)?;

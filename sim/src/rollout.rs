@@ -88,10 +88,12 @@ impl Rollout {
         let mut queries = 0;
         while env.steps() < TIME_LIMIT_STEPS && !env.success() {
             policy.sample(&history, self.batch, &mut self.samples)?;
-            // The policy executes sample 0 of its i.i.d. batch.
+            // The policy executes one of its samples: the medoid over the executed steps.
+            let chosen = medoid(&self.samples, self.batch);
+            let exec = chosen * CHUNK_LEN..(chosen + 1) * CHUNK_LEN;
             let mut buffer = episode.loan(true)?;
             buffer.batch_mut().copy_from_slice(&self.samples);
-            buffer.executed_mut().expect("loaned with the executed chunk").copy_from_slice(&self.samples[..CHUNK_LEN]);
+            buffer.executed_mut().expect("loaned with the executed chunk").copy_from_slice(&self.samples[exec.clone()]);
             let verdict = episode.check(buffer).with_context(|| format!("check of query {queries}"))?;
             let mut s = [0.0; 5];
             s.copy_from_slice(&verdict.scores[..5]);
@@ -104,7 +106,7 @@ impl Rollout {
                 if env.steps() >= TIME_LIMIT_STEPS || env.success() {
                     break;
                 }
-                let a = &self.samples[j * ACTION_DIM..(j + 1) * ACTION_DIM];
+                let a = &self.samples[exec.start + j * ACTION_DIM..exec.start + (j + 1) * ACTION_DIM];
                 env.step([f64::from(a[0]), f64::from(a[1])]);
                 history.rotate_left(1);
                 history[OBS_HORIZON - 1] = env.state();
@@ -141,6 +143,25 @@ impl Rollout {
         }
         Ok(())
     }
+}
+
+/// The sample whose first `EXEC_HORIZON` steps have the smallest summed distance to every
+/// other sample's: a sample from the batch's dominant mode, never an average of modes.
+pub fn medoid(samples: &[f32], batch: usize) -> usize {
+    let n = EXEC_HORIZON * ACTION_DIM;
+    let row = |i: usize| &samples[i * CHUNK_LEN..i * CHUNK_LEN + n];
+    let mut best = (f32::INFINITY, 0);
+    for i in 0..batch {
+        let mut total = 0.0;
+        for j in 0..batch {
+            let d2: f32 = row(i).iter().zip(row(j)).map(|(a, b)| (a - b) * (a - b)).sum();
+            total += d2.sqrt();
+        }
+        if total < best.0 {
+            best = (total, i);
+        }
+    }
+    best.1
 }
 
 /// Index of the combined alarm slot check (re-exported for the report).

@@ -50,7 +50,7 @@ impl Split {
 
     /// A seeded start (the same for every split) and the side an expert would take.
     pub fn start(self, seed: u64) -> (Start, Side) {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0f_57a7);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005e_ed0f_57a7);
         let object: [f64; 2] = [rng.random_range(-0.1..0.1), rng.random_range(-0.34..-0.26)];
         let side = if rng.random_bool(0.5) { Side::Left } else { Side::Right };
         let keep_out = self.params().object_radius + PUSHER_RADIUS + 0.02;
