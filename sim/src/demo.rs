@@ -125,7 +125,9 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     println!("  {} of {cal_runs} succeeded ({:.0}s)", cal_dirs.len(), t0.elapsed().as_secs_f64());
     let stac = evaluation::task_stac();
     if cal_dirs.is_empty() {
-        bail!("no calibration rollout succeeded in {cal_runs} tries: the policy cannot be calibrated");
+        println!(
+            "WARNING: no calibration rollout succeeded in {cal_runs} tries: every threshold is infinite, no detector can alarm"
+        );
     }
     let cal_scored = evaluation::score(&cal_dirs, &stac)?;
     let calibration = evaluation::calibrate(&cal_scored, cfg.delta, &stac)?;

@@ -52,14 +52,17 @@ pub fn score(dirs: &[(String, PathBuf)], stac: &TaskStac) -> Result<Vec<ScoredEp
     Ok(out)
 }
 
-/// Thresholds from the successful calibration episodes (the paper's conformal rule).
+/// Thresholds from the successful calibration episodes (the paper's conformal rule). Without
+/// any, every threshold is infinite (no alarm can be raised), as for too few episodes.
 pub fn calibrate(episodes: &[ScoredEpisode], delta: f64, stac: &TaskStac) -> Result<CalibrationFile> {
     let ok: Vec<&ScoredEpisode> = episodes.iter().filter(|e| e.success).collect();
-    if ok.is_empty() {
-        bail!("no successful calibration episode");
-    }
     let mut thresholds = BTreeMap::new();
-    for det in ok[0].scores.scores.keys() {
+    if ok.is_empty() {
+        for det in detectors() {
+            thresholds.insert(det.to_string(), f64::INFINITY);
+        }
+    }
+    for det in ok.first().map(|e| e.scores.scores.keys().collect::<Vec<_>>()).unwrap_or_default() {
         let terminal: Vec<f64> = ok.iter().map(|e| e.scores.terminal(det).unwrap_or(0.0)).collect();
         let t = QuantileRule::Conformal.threshold(&terminal, delta)?;
         thresholds.insert(det.to_string(), t.value);
