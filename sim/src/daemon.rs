@@ -1,6 +1,7 @@
 //! Starting a private `sentineld` for the demo and the tests: unique service prefix, its own
 //! temporary config, task settings, calibration and recording folders.
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -70,6 +71,16 @@ impl DaemonProcess {
                 (c, format!("{} daemon (sentineld's code; no sentineld binary found)", exe.display()))
             }
         };
+        // SAFETY: prctl is async-signal-safe; it makes the daemon exit with its parent, so a
+        // demo killed by a signal leaves no daemon behind.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
         let child = cmd.stdout(Stdio::null()).stderr(log).spawn().context("starting sentineld")?;
         Ok(DaemonProcess { child, prefix, dir, recording: recording.to_path_buf(), how })
     }
