@@ -11,11 +11,12 @@ python="$root/.venv/bin/python"
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
+# sim/ (MuJoCo + candle) is work in progress with its own script, scripts/test-sim.sh.
 echo "== cargo clippy"
-cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy --workspace --exclude sentinel-sim --all-targets -- -D warnings
 echo "== cargo test"
-cargo build --workspace --bins
-cargo test --workspace
+cargo build --bins
+cargo test
 
 echo "== python tests"
 export SENTINEL_BIN="$root/target/debug/sentinel" SENTINELD_BIN="$root/target/debug/sentineld"
