@@ -115,6 +115,56 @@ pub struct RecordingConfig {
     pub queue: usize,
 }
 
+/// How the VLM monitor's alarm combines with STAC's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Combine {
+    /// Alarm when STAC or the VLM alarms (the paper's Sentinel).
+    Or,
+    /// Alarm only when both have alarmed.
+    And,
+}
+
+/// `[vlm.tasks.NAME]`: per-task overrides of `[vlm]`.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmTaskSection {
+    /// Overrides `vlm.combine`.
+    pub combine: Option<Combine>,
+    /// A folder holding this task's recorded episodes (episode folders directly inside).
+    pub references_dir: Option<PathBuf>,
+}
+
+/// `[vlm]`: the VLM task-progress monitor.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmSection {
+    /// The VLM monitor's configuration file (`docs/vlm.md`; "" none: no VLM monitor).
+    pub config: PathBuf,
+    /// How the VLM alarm combines with STAC's.
+    pub combine: Combine,
+    /// Recorded episodes (`<dir>/<task>/<episode>/`) to take reference frames from ("": the
+    /// recording folder).
+    pub references_dir: PathBuf,
+    /// Most successful episodes of a task read for its reference frames (newest first).
+    pub reference_episodes: usize,
+    /// Seconds the recorder waits, after END, for a VLM query still in flight before it writes
+    /// `vlm.json` without it.
+    pub answer_wait_s: f64,
+    /// Ended episodes whose answers stay retrievable by clients.
+    pub keep_ended: usize,
+    /// Per-task overrides.
+    #[serde(default)]
+    pub tasks: std::collections::BTreeMap<String, VlmTaskSection>,
+}
+
+impl VlmSection {
+    /// The combination rule of `task`.
+    pub fn combine_of(&self, task: &str) -> Combine {
+        self.tasks.get(task).and_then(|t| t.combine).unwrap_or(self.combine)
+    }
+}
+
 /// `[log]`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -137,6 +187,8 @@ pub struct DaemonConfig {
     pub recording: RecordingConfig,
     /// `[log]`.
     pub log: LogConfig,
+    /// `[vlm]`.
+    pub vlm: VlmSection,
 }
 
 #[derive(Deserialize)]
@@ -147,6 +199,7 @@ struct RawConfig {
     tasks: TasksConfig,
     recording: RecordingConfig,
     log: LogConfig,
+    vlm: VlmSection,
 }
 
 impl DaemonConfig {
@@ -182,6 +235,7 @@ impl DaemonConfig {
             tasks: raw.tasks,
             recording: raw.recording,
             log: raw.log,
+            vlm: raw.vlm,
         };
         config.validate(origin)?;
         Ok(config)
@@ -242,6 +296,19 @@ impl DaemonConfig {
         if self.recording.tasks.iter().any(|t| t.is_empty()) {
             return invalid("recording.tasks", "holds an empty task name".into());
         }
+        let v = &self.vlm;
+        if !(v.answer_wait_s.is_finite() && (0.0..=3600.0).contains(&v.answer_wait_s)) {
+            return invalid("vlm.answer_wait_s", format!("must be 0..=3600 seconds, got {}", v.answer_wait_s));
+        }
+        if !(1..=1000).contains(&v.reference_episodes) {
+            return invalid("vlm.reference_episodes", format!("must be 1..=1000, got {}", v.reference_episodes));
+        }
+        if v.keep_ended > 65536 {
+            return invalid("vlm.keep_ended", format!("must be 0..=65536, got {}", v.keep_ended));
+        }
+        if !v.tasks.is_empty() && v.config.as_os_str().is_empty() {
+            return invalid("vlm.tasks", "set, but no VLM monitor is configured (vlm.config is empty)".into());
+        }
         if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.filter) {
             return invalid("log.filter", format!("is not a tracing filter: {e}"));
         }
@@ -270,6 +337,8 @@ mod tests {
         assert_eq!(c.service.wake, WakeMode::Event);
         assert_eq!(c.limits.max_scalars, MAX_SCALARS);
         assert!(!c.records("pusht"), "no recording folder by default");
+        assert!(c.vlm.config.as_os_str().is_empty(), "no VLM monitor by default");
+        assert_eq!(c.vlm.combine, Combine::Or);
     }
 
     #[test]
@@ -282,6 +351,17 @@ mod tests {
         assert_eq!(c.service.prefix, "t/1");
         assert_eq!(c.service.max_clients, 128, "other keys keep the default");
         assert!(c.records("pusht") && !c.records("close_box"));
+    }
+
+    #[test]
+    fn vlm_combine_per_task() {
+        let c = DaemonConfig::parse(
+            "[vlm]\nconfig = \"v.toml\"\ncombine = \"or\"\n[vlm.tasks.pusht]\ncombine = \"and\"",
+            "test",
+        )
+        .unwrap();
+        assert_eq!((c.vlm.combine_of("pusht"), c.vlm.combine_of("close_box")), (Combine::And, Combine::Or));
+        assert_eq!(c.vlm.answer_wait_s, 120.0, "other [vlm] keys keep the default");
     }
 
     #[test]
@@ -298,5 +378,13 @@ mod tests {
         assert!(e.contains("sometimes") || e.contains("wake"), "{e}");
         let e = DaemonConfig::parse("[service]\nprefix = \"a b\"", "f.toml").unwrap_err().to_string();
         assert!(e.contains("service.prefix"), "{e}");
+        let e = DaemonConfig::parse("[vlm]\ncombine = \"xor\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("xor") || e.contains("combine"), "{e}");
+        let e = DaemonConfig::parse("[vlm]\nconfig = \"v.toml\"\n[vlm.tasks.pusht]\ncombin = \"and\"", "f.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("combin"), "{e}");
+        let e = DaemonConfig::parse("[vlm]\nanswer_wait_s = -1", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("vlm.answer_wait_s"), "{e}");
     }
 }

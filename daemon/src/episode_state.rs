@@ -72,8 +72,10 @@ pub struct EpisodeState {
     pub last_activity: Instant,
     /// Recording buffers, when the task is recorded.
     pub recording: Option<Recording>,
-    /// The newest frame, for the VLM monitor.
+    /// The newest frame.
     pub latest_frame: Option<LatestFrame>,
+    /// The VLM monitor's link, when it watches the episode.
+    pub vlm: Option<crate::vlm_link::EpisodeVlm>,
 }
 
 /// Who and what an episode is, from BEGIN.
@@ -126,6 +128,7 @@ impl EpisodeState {
             last_activity: Instant::now(),
             recording,
             latest_frame: None,
+            vlm: None,
         }
     }
 

@@ -9,6 +9,7 @@
 //! - [`catalog`] resolves task settings and calibration thresholds;
 //! - [`recorder`] records episodes off the hot path;
 //! - [`liveness`] notices dead clients;
+//! - [`vlm_link`] connects episodes to the VLM task-progress monitor;
 //! - [`compute_stats`] keeps compute-time percentiles for `sentinel status`.
 
 pub mod catalog;
@@ -19,3 +20,4 @@ pub mod liveness;
 pub mod ports;
 pub mod recorder;
 pub mod server;
+pub mod vlm_link;

@@ -19,6 +19,8 @@ pub struct Ports {
     pub check: Server<ipc::Service, [f32], CheckHeader, Verdict, ()>,
     /// Frames.
     pub frames: Subscriber<ipc::Service, [u8], FrameHeader>,
+    /// Requests for the VLM answers of an episode (answered with JSON).
+    pub vlm: Server<ipc::Service, ControlRequest, (), [u8], ()>,
     names: ServiceNames,
 }
 
@@ -106,6 +108,16 @@ impl Ports {
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(ipc_err(format!("creating {}", names.frames())))?;
+        let vlm_service = node
+            .service_builder(&service_name(&names.vlm())?)
+            .request_response::<ControlRequest, [u8]>()
+            .max_servers(2)
+            .max_clients(clients)
+            .max_nodes(nodes)
+            .max_active_requests_per_client(2)
+            .max_response_buffer_size(2)
+            .open_or_create()
+            .map_err(ipc_err(format!("creating {}", names.vlm())))?;
         let wake_service = node
             .service_builder(&service_name(&names.daemon_wake())?)
             .event()
@@ -119,8 +131,14 @@ impl Ports {
         let check = check_service.server_builder().create().map_err(ipc_err("check server"))?;
         let frames =
             frames_service.subscriber_builder().buffer_size(4).create().map_err(ipc_err("frames subscriber"))?;
+        let vlm = vlm_service
+            .server_builder()
+            .initial_max_slice_len(64 * 1024)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc_err("vlm server"))?;
         let wake = wake_service.listener_builder().create().map_err(ipc_err("wake-up listener"))?;
-        Ok((Ports { node, control, check, frames, names }, wake))
+        Ok((Ports { node, control, check, frames, vlm, names }, wake))
     }
 
     /// The service names.

@@ -1,11 +1,40 @@
 //! Recording: per-episode buffers filled on the check path (one copy per query, into memory
-//! reserved at begin) and a writer thread that saves finished episodes atomically.
+//! reserved at begin) and a writer thread that saves finished episodes atomically, with the VLM
+//! monitor's answers (`vlm.json`) once its last query is in.
 
 use std::path::PathBuf;
-use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use sentinel_core::episode::{Episode, EpisodeMeta, Frames};
+use sentinel_vlm::VlmEpisode;
+
+/// The VLM answers to save with an episode: its handle, and until when to wait for a query in flight.
+pub struct VlmAnswers {
+    /// The task.
+    pub task: String,
+    /// The ended VLM episode.
+    pub episode: Arc<VlmEpisode>,
+    /// Write without the query in flight after this.
+    pub wait_until: Instant,
+}
+
+struct Job {
+    dir: PathBuf,
+    episode: Episode,
+    vlm: Option<VlmAnswers>,
+}
+
+impl Job {
+    fn ready(&self, now: Instant) -> bool {
+        self.vlm.as_ref().is_none_or(|v| !v.episode.status().in_flight || now >= v.wait_until)
+    }
+}
+
+/// How often the writer looks at episodes waiting for a VLM answer.
+const VLM_POLL: Duration = Duration::from_millis(50);
 
 /// What an open episode has recorded so far.
 #[derive(Debug)]
@@ -106,7 +135,7 @@ impl Recording {
 
 /// The writer thread. Dropping it (or [`Recorder::shutdown`]) writes what is queued, then joins.
 pub struct Recorder {
-    sender: Option<Sender<(PathBuf, Episode)>>,
+    sender: Option<Sender<Job>>,
     thread: Option<JoinHandle<usize>>,
     warn_above: usize,
     queued: std::sync::Arc<std::sync::atomic::AtomicUsize>,
@@ -115,7 +144,7 @@ pub struct Recorder {
 impl Recorder {
     /// Starts the writer; a warning is logged while more than `warn_above` episodes wait.
     pub fn start(warn_above: usize) -> std::io::Result<Recorder> {
-        let (sender, receiver) = channel::<(PathBuf, Episode)>();
+        let (sender, receiver) = channel::<Job>();
         let queued = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let q = queued.clone();
         let thread =
@@ -123,14 +152,15 @@ impl Recorder {
         Ok(Recorder { sender: Some(sender), thread: Some(thread), warn_above, queued })
     }
 
-    /// Queues a finished episode (never blocks, never drops: the queue is unbounded).
-    pub fn submit(&self, dir: PathBuf, episode: Episode) {
+    /// Queues a finished episode (never blocks, never drops: the queue is unbounded), with its
+    /// VLM answers if the monitor watched it.
+    pub fn submit(&self, dir: PathBuf, episode: Episode, vlm: Option<VlmAnswers>) {
         let waiting = self.queued.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         if waiting > self.warn_above {
             tracing::warn!(waiting, "recording writer is behind");
         }
         if let Some(s) = &self.sender
-            && s.send((dir, episode)).is_err()
+            && s.send(Job { dir, episode, vlm }).is_err()
         {
             tracing::error!("recording writer thread is gone; episode not saved");
         }
@@ -149,22 +179,63 @@ impl Drop for Recorder {
     }
 }
 
-fn write_loop(receiver: Receiver<(PathBuf, Episode)>, queued: std::sync::Arc<std::sync::atomic::AtomicUsize>) -> usize {
+fn write_loop(receiver: Receiver<Job>, queued: std::sync::Arc<std::sync::atomic::AtomicUsize>) -> usize {
     let mut saved = 0;
-    for (dir, episode) in receiver {
-        if let Some(parent) = dir.parent()
-            && let Err(e) = std::fs::create_dir_all(parent)
-        {
-            tracing::error!(dir = %parent.display(), error = %e, "cannot create the recording folder");
-        }
-        match episode.save_atomic(&dir) {
-            Ok(()) => {
-                saved += 1;
-                tracing::info!(dir = %dir.display(), queries = episode.queries, aborted = episode.meta.aborted, "episode recorded");
+    let mut waiting: Vec<Job> = Vec::new();
+    let mut open = true;
+    while open || !waiting.is_empty() {
+        if open {
+            let received = if waiting.is_empty() {
+                receiver.recv().map_err(|_| RecvTimeoutError::Disconnected)
+            } else {
+                receiver.recv_timeout(VLM_POLL)
+            };
+            match received {
+                Ok(job) => waiting.push(job),
+                Err(RecvTimeoutError::Disconnected) => open = false,
+                Err(RecvTimeoutError::Timeout) => {}
             }
-            Err(e) => tracing::error!(dir = %dir.display(), error = %e, "episode not recorded"),
+            while let Ok(job) = receiver.try_recv() {
+                waiting.push(job);
+            }
         }
-        queued.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        // Shutting down (the channel closed): the monitor stops with the daemon, so waiting is pointless.
+        let now = Instant::now();
+        let (ready, still): (Vec<Job>, Vec<Job>) = waiting.drain(..).partition(|j| !open || j.ready(now));
+        waiting = still;
+        for job in ready {
+            saved += save(job) as usize;
+            queued.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        }
     }
     saved
+}
+
+fn save(job: Job) -> bool {
+    let Job { dir, episode, vlm } = job;
+    if let Some(parent) = dir.parent()
+        && let Err(e) = std::fs::create_dir_all(parent)
+    {
+        tracing::error!(dir = %parent.display(), error = %e, "cannot create the recording folder");
+    }
+    match episode.save_atomic(&dir) {
+        Ok(()) => {
+            tracing::info!(dir = %dir.display(), queries = episode.queries, aborted = episode.meta.aborted, "episode recorded");
+        }
+        Err(e) => {
+            tracing::error!(dir = %dir.display(), error = %e, "episode not recorded");
+            return false;
+        }
+    }
+    if let Some(v) = vlm {
+        let record = crate::vlm_link::record_of(&v.task, &v.episode);
+        if record.status.in_flight {
+            tracing::warn!(dir = %dir.display(), "VLM query still in flight: vlm.json written without it");
+        }
+        match record.save(&dir) {
+            Ok(()) => tracing::debug!(dir = %dir.display(), queries = record.queries.len(), "VLM answers recorded"),
+            Err(e) => tracing::error!(error = %e, "VLM answers not recorded"),
+        }
+    }
+    true
 }

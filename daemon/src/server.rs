@@ -23,9 +23,11 @@ use crate::config::{DaemonConfig, WakeMode, optional_dir};
 use crate::episode_state::{CheckRefusal, CheckRequest, EpisodeScoring, EpisodeSetup, EpisodeState, first_bad_value};
 use crate::liveness::LivenessWatcher;
 use crate::ports::Ports;
-use crate::recorder::{Recorder, Recording};
+use crate::recorder::{Recorder, Recording, VlmAnswers};
+use crate::vlm_link::VlmHub;
 
 type ControlRequestIn = ActiveRequest<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+type VlmRequestIn = ActiveRequest<ipc::Service, ControlRequest, (), [u8], ()>;
 
 /// Flags set by signal handlers.
 #[derive(Debug, Clone, Default)]
@@ -74,6 +76,7 @@ pub struct Daemon {
     signals: SignalFlags,
     last_reload_scan: Instant,
     shutting_down: bool,
+    vlm: Option<VlmHub>,
 }
 
 /// Why the daemon could not start.
@@ -91,6 +94,9 @@ pub enum StartError {
     /// WaitSet.
     #[error("iceoryx2 WaitSet: {0}")]
     WaitSet(String),
+    /// The VLM monitor.
+    #[error(transparent)]
+    Vlm(#[from] crate::vlm_link::VlmStartError),
 }
 
 fn unix_nanos() -> u128 {
@@ -101,6 +107,7 @@ impl Daemon {
     /// Sets everything up: services, calibrations, the recorder and the liveness watcher.
     pub fn start(config: DaemonConfig, signals: SignalFlags) -> Result<(Daemon, Listener<ipc::Service>), StartError> {
         let catalog = TaskCatalog::load(optional_dir(&config.tasks.dir), optional_dir(&config.tasks.calibration_dir))?;
+        let vlm = VlmHub::start(&config.vlm, optional_dir(&config.recording.dir))?;
         let (ports, wake) = Ports::create(&config)?;
         let recorder = match optional_dir(&config.recording.dir) {
             Some(_) => Some(Recorder::start(config.recording.queue)?),
@@ -114,6 +121,7 @@ impl Daemon {
             calibrated_tasks = catalog.calibrated_tasks(),
             recording = ?optional_dir(&config.recording.dir),
             wake = ?config.service.wake,
+            vlm = vlm.is_some(),
             "sentineld ready"
         );
         let daemon = Daemon {
@@ -134,6 +142,7 @@ impl Daemon {
             signals,
             last_reload_scan: Instant::now(),
             shutting_down: false,
+            vlm,
         };
         Ok((daemon, wake))
     }
@@ -158,6 +167,10 @@ impl Daemon {
                 round += 1;
             }
             round += self.drain_frames();
+            if let Ok(Some(request)) = self.ports.vlm.receive() {
+                self.handle_vlm(request);
+                round += 1;
+            }
             if round == 0 {
                 return served;
             }
@@ -366,8 +379,19 @@ impl Daemon {
             Recording::new(meta, b, expected, dir, self.config.recording.frames)
         });
         let uncalibrated = scoring.rule.is_none();
+        let vlm = self.vlm.as_ref().and_then(|hub| match hub.begin(&task, &description, time_limit_s, rate_hz, k) {
+            Ok(v) => Some(v),
+            Err(e) => {
+                tracing::warn!(task, error = %e, "episode runs without the VLM monitor");
+                None
+            }
+        });
+        if vlm.is_some() {
+            response.flags |= control_flags::VLM;
+        }
         let setup = EpisodeSetup { id, client, task: task.clone(), geometry, batch: b, scalar_count: s };
-        let state = EpisodeState::new(setup, scoring, recording);
+        let mut state = EpisodeState::new(setup, scoring, recording);
+        state.vlm = vlm;
         self.episodes.insert(id, state);
         self.episodes_begun += 1;
         response.episode_id = id;
@@ -437,9 +461,21 @@ impl Daemon {
             why,
             "episode finalised"
         );
+        let vlm = episode.vlm.take().map(|link| {
+            link.episode.end();
+            if let Some(hub) = self.vlm.as_mut() {
+                hub.ended(id, &episode.task, link.episode.clone());
+            }
+            let wait = self.vlm.as_ref().map_or(0.0, VlmHub::answer_wait_s);
+            VlmAnswers {
+                task: episode.task.clone(),
+                episode: link.episode,
+                wait_until: Instant::now() + Duration::from_secs_f64(wait),
+            }
+        });
         if let (Some(recording), Some(recorder)) = (episode.recording.take(), self.recorder.as_ref()) {
             let (dir, recorded) = recording.finish(success, aborted);
-            recorder.submit(dir, recorded);
+            recorder.submit(dir, recorded, vlm);
         }
     }
 
@@ -528,7 +564,57 @@ impl Daemon {
             };
             return Err((error_code::NON_FINITE, format!("{} at {place} (limit 1e15)", payload[i])));
         }
-        episode.score(&layout, payload, verdict)
+        episode.score(&layout, payload, verdict)?;
+        if let Some(vlm) = &episode.vlm {
+            vlm.on_check(header.query_index, verdict);
+        }
+        Ok(())
+    }
+
+    /// A client asks for the VLM answers of an episode (open, or recently ended).
+    fn handle_vlm(&mut self, active: VlmRequestIn) {
+        let request = *active.payload();
+        let id = request.episode_id;
+        let body = match (&self.vlm, self.episodes.get(&id)) {
+            _ if request.protocol_version != PROTOCOL_VERSION => crate::vlm_link::reply(
+                id,
+                Err((
+                    error_code::PROTOCOL_VERSION,
+                    format!("client speaks protocol {}, sentineld {PROTOCOL_VERSION}", request.protocol_version),
+                )),
+            ),
+            _ if request.op != op::VLM_ANSWERS => crate::vlm_link::reply(
+                id,
+                Err((error_code::BAD_REQUEST, format!("op {} on the vlm service (expected 6)", request.op))),
+            ),
+            (None, _) => crate::vlm_link::reply(
+                id,
+                Err((error_code::BAD_REQUEST, "this sentineld runs no VLM monitor (vlm.config)".into())),
+            ),
+            (Some(_), Some(episode)) => match &episode.vlm {
+                Some(link) => crate::vlm_link::reply(id, Ok((&episode.task, &link.episode, true))),
+                None => crate::vlm_link::reply(
+                    id,
+                    Err((error_code::BAD_REQUEST, format!("the VLM monitor does not watch episode {id:016x}"))),
+                ),
+            },
+            (Some(hub), None) => match hub.ended_episode(id) {
+                Some((task, ended)) => crate::vlm_link::reply(id, Ok((task, ended, false))),
+                None => {
+                    let (code, message) = self.episode_gone(id);
+                    crate::vlm_link::reply(id, Err((code, message)))
+                }
+            },
+        };
+        match active.loan_slice_uninit(body.len()) {
+            Ok(slice) => {
+                if let Err(e) = slice.write_from_slice(&body).send() {
+                    tracing::warn!(error = ?e, "cannot answer a VLM answers request");
+                }
+            }
+            Err(e) => tracing::warn!(error = ?e, len = body.len(), "cannot loan the VLM answers response"),
+        }
+        self.notify_client(request.node_id());
     }
 
     fn drain_frames(&mut self) -> usize {
@@ -551,7 +637,12 @@ impl Daemon {
                 && pixels.len() <= self.config.limits.max_frame_bytes;
             tracing::trace!(step = header.step, len = pixels.len(), "frame received");
             match self.episodes.get_mut(&header.episode_id) {
-                Some(episode) if ok => episode.store_frame(&header, pixels),
+                Some(episode) if ok => {
+                    episode.store_frame(&header, pixels);
+                    if let Some(vlm) = &episode.vlm {
+                        vlm.frame(&header, pixels);
+                    }
+                }
                 _ => {
                     self.frames_refused += 1;
                     tracing::debug!(

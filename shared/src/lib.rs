@@ -9,6 +9,7 @@
 //! - [`metrics`]: episode-level detection metrics.
 //! - [`prompts`]: the VLM monitor's prompts (paper appendix B.4) and the answer parser.
 //! - [`task`]: per-task settings (horizons, mask, STAC rules) as TOML data.
+//! - [`vlm`]: the VLM monitor's answers as recorded (`vlm.json`) and sent to clients.
 //! - [`wire`]: the shared-memory wire format spoken between `sentineld` and its clients.
 
 pub mod baselines;
@@ -19,4 +20,5 @@ pub mod prompts;
 pub mod score;
 pub mod stac;
 pub mod task;
+pub mod vlm;
 pub mod wire;

@@ -220,6 +220,10 @@ impl EpisodeShared {
             status.answered_at_s = Some(time_s);
             status.queries += 1;
             status.unparsable_answers += unparsable;
+            status.answered_unix_ns = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64)
+                .max(1);
             if counts_as_failure && !status.alarm {
                 status.alarm = true;
                 status.alarm_at_s = Some(time_s);

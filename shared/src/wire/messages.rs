@@ -19,6 +19,9 @@ pub mod op {
     pub const STATUS: u32 = 4;
     /// Unregister the client; its open episodes are finalised as aborted.
     pub const BYE: u32 = 5;
+    /// On `<prefix>/vlm` (not the control service): the VLM monitor's answers of `episode_id`
+    /// (open, or among the recently ended), as JSON.
+    pub const VLM_ANSWERS: u32 = 6;
 }
 
 /// Values of [`ControlRequest::success`] for [`op::END`].
@@ -38,6 +41,8 @@ pub mod control_flags {
     pub const WANTS_WAKE: u32 = 1;
     /// BEGIN response: the task has no calibration file; scores are computed, no alarm is raised.
     pub const UNCALIBRATED: u32 = 2;
+    /// BEGIN response: the VLM monitor watches this episode.
+    pub const VLM: u32 = 4;
 }
 
 /// Bits of [`CheckHeader::flags`].
@@ -50,14 +55,31 @@ pub mod check_flags {
 pub mod verdict_flags {
     /// The combined alarm: one of the task's alarm detectors crossed its threshold.
     pub const ALARM: u32 = 1;
-    /// The task has no calibration: scores only, never an alarm.
+    /// The task has no calibration: STAC scores only, never a STAC alarm.
     pub const UNCALIBRATED: u32 = 2;
+    /// The VLM monitor watches this episode (`vlm_status` is its state).
+    pub const VLM: u32 = 4;
+    /// The VLM half of the alarm: a finished VLM query counted as a failure (latched).
+    pub const VLM_ALARM: u32 = 8;
 }
 
-/// Values of [`Verdict::vlm_status`] (the VLM monitor fills the others in).
+/// Values of [`Verdict::vlm_status`]: the VLM monitor's state (`sentinel_core::vlm::VlmState`).
+/// [`verdict_flags::VLM`] tells whether a monitor runs at all.
 pub mod vlm_status {
-    /// No VLM monitor runs for this episode.
+    /// No VLM monitor runs for this episode, or no query was asked yet.
     pub const DISABLED: u32 = 0;
+    /// No query asked yet (same code as [`DISABLED`]).
+    pub const NONE: u32 = 0;
+    /// The first query is in flight.
+    pub const PENDING: u32 = 1;
+    /// The latest answer: the robot is making progress.
+    pub const OK: u32 = 2;
+    /// The latest answer: the robot is failing.
+    pub const FAILURE: u32 = 3;
+    /// The latest query got no answer (timeouts, errors, retries spent).
+    pub const UNAVAILABLE: u32 = 4;
+    /// The latest answer had no readable "Overall assessment".
+    pub const UNPARSABLE: u32 = 5;
 }
 
 /// Detector slots of [`Verdict::values`], [`Verdict::scores`] and [`Verdict::thresholds`].
@@ -446,6 +468,16 @@ impl Verdict {
     /// Whether the task is uncalibrated (scores only).
     pub fn uncalibrated(&self) -> bool {
         self.flags & verdict_flags::UNCALIBRATED != 0
+    }
+
+    /// Whether the VLM monitor watches this episode.
+    pub fn vlm_monitored(&self) -> bool {
+        self.flags & verdict_flags::VLM != 0
+    }
+
+    /// Whether the VLM half of the alarm is raised (a VLM query counted as a failure).
+    pub fn vlm_alarm(&self) -> bool {
+        self.flags & verdict_flags::VLM_ALARM != 0
     }
 
     /// Whether detector slot `slot` alarmed.

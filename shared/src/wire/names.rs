@@ -18,6 +18,7 @@ pub enum ServiceNameError {
 /// | `<prefix>/control` | request-response | [`super::ControlRequest`] -> [`super::ControlResponse`] |
 /// | `<prefix>/check` | request-response | `[f32]` + [`super::CheckHeader`] -> [`super::Verdict`] |
 /// | `<prefix>/frames` | publish-subscribe | `[u8]` + [`super::FrameHeader`] |
+/// | `<prefix>/vlm` | request-response | [`super::ControlRequest`] -> `[u8]` (JSON) |
 /// | `<prefix>/daemon` | event | clients notify after each request or frame |
 /// | `<prefix>/client/<node id hex>` | event | created by a client; the daemon notifies it after each response |
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -72,6 +73,13 @@ impl ServiceNames {
         format!("{}/daemon", self.prefix)
     }
 
+    /// Request-response service for the VLM monitor's answers of an episode
+    /// ([`super::ControlRequest`] with [`super::op::VLM_ANSWERS`] -> `[u8]` of JSON, a
+    /// [`crate::vlm::VlmReply`]).
+    pub fn vlm(&self) -> String {
+        format!("{}/vlm", self.prefix)
+    }
+
     /// Event service a client creates and listens on; the daemon notifies it after responding.
     pub fn client_wake(&self, node_id: u128) -> String {
         format!("{}/client/{node_id:032x}", self.prefix)
@@ -88,6 +96,7 @@ mod tests {
         assert_eq!(n.control(), "t/123/control");
         assert_eq!(n.check(), "t/123/check");
         assert_eq!(n.frames(), "t/123/frames");
+        assert_eq!(n.vlm(), "t/123/vlm");
         assert_eq!(n.daemon_wake(), "t/123/daemon");
         assert_eq!(n.client_wake(0xab), format!("t/123/client/{}ab", "0".repeat(30)));
         assert_eq!(ServiceNames::default().prefix(), "sentinel");

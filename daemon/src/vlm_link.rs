@@ -1,0 +1,243 @@
+//! The daemon's side of the VLM task-progress monitor (`sentinel-vlm`): one monitor for the
+//! daemon, reference frames per task, and per episode a handle that takes frames, is ticked at
+//! each check and fills the verdict's VLM fields. Every call on the check path returns at once:
+//! queries, JPEG encoding and HTTP run on the monitor's own threads.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use sentinel_core::episode::Episode;
+use sentinel_core::vlm::{VlmRecord, VlmReply};
+use sentinel_core::wire::{FrameHeader, Verdict, error_code, verdict_flags};
+use sentinel_vlm::{EpisodeInfo, Frame, ReferenceFrames, VlmConfig, VlmEpisode, VlmError, VlmMonitor};
+
+use crate::config::{Combine, VlmSection};
+
+/// Why the VLM monitor could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum VlmStartError {
+    /// The VLM config file, its key variable, or the runtime.
+    #[error("vlm.config {path}: {source}")]
+    Monitor {
+        /// The VLM config file.
+        path: PathBuf,
+        /// The cause (names the bad key or the unset variable).
+        source: VlmError,
+    },
+}
+
+/// The daemon's VLM monitor and what it shares between episodes.
+pub struct VlmHub {
+    monitor: VlmMonitor,
+    section: VlmSection,
+    references: HashMap<String, Arc<ReferenceFrames>>,
+    ended: VecDeque<(u64, String, Arc<VlmEpisode>)>,
+}
+
+/// One episode's link to the monitor.
+pub struct EpisodeVlm {
+    /// The monitor's episode handle (shared with the recorder and the ended-episodes list).
+    pub episode: Arc<VlmEpisode>,
+    combine: Combine,
+    k: u64,
+}
+
+impl VlmHub {
+    /// Starts the monitor when `section.config` names a file (reads the file and the API key
+    /// variable it names), and reads the reference frames of every task whose prompts need them.
+    pub fn start(section: &VlmSection, recording_dir: Option<&Path>) -> Result<Option<VlmHub>, VlmStartError> {
+        let Some(path) = crate::config::optional_dir(&section.config) else { return Ok(None) };
+        let err = |source| VlmStartError::Monitor { path: path.to_path_buf(), source };
+        let config = VlmConfig::load(path).map_err(err)?;
+        let references = load_references(&config, section, recording_dir);
+        let monitor = VlmMonitor::start(config).map_err(err)?;
+        tracing::info!(
+            config = %path.display(),
+            provider = ?monitor.config().provider.kind,
+            model = monitor.config().provider.model,
+            tasks_with_references = references.len(),
+            "VLM monitor started"
+        );
+        Ok(Some(VlmHub { monitor, section: section.clone(), references, ended: VecDeque::new() }))
+    }
+
+    /// Begins watching an episode. `Err` says why the VLM cannot watch it (the episode then runs
+    /// with STAC alone).
+    pub fn begin(
+        &self,
+        task: &str,
+        description: &str,
+        time_limit_s: Option<f64>,
+        rate_hz: f64,
+        k: usize,
+    ) -> Result<EpisodeVlm, VlmError> {
+        let info = EpisodeInfo {
+            task: task.to_owned(),
+            description: description.to_owned(),
+            time_limit_s: time_limit_s.unwrap_or(0.0),
+            rate_hz,
+            k,
+            references: self.references.get(task).cloned().unwrap_or_default(),
+        };
+        let episode = self.monitor.begin(info)?;
+        Ok(EpisodeVlm { episode: Arc::new(episode), combine: self.section.combine_of(task), k: k as u64 })
+    }
+
+    /// Remembers an ended episode so clients can still fetch its answers.
+    pub fn ended(&mut self, id: u64, task: &str, episode: Arc<VlmEpisode>) {
+        if self.section.keep_ended == 0 {
+            return;
+        }
+        while self.ended.len() >= self.section.keep_ended {
+            self.ended.pop_front();
+        }
+        self.ended.push_back((id, task.to_owned(), episode));
+    }
+
+    /// An ended episode's task and handle, if still kept.
+    pub fn ended_episode(&self, id: u64) -> Option<(&str, &VlmEpisode)> {
+        self.ended.iter().rev().find(|(e, _, _)| *e == id).map(|(_, task, e)| (task.as_str(), &**e))
+    }
+
+    /// How long the recorder waits for a query in flight at END.
+    pub fn answer_wait_s(&self) -> f64 {
+        self.section.answer_wait_s
+    }
+}
+
+impl EpisodeVlm {
+    /// Hands an RGB frame to the monitor (shared, not copied again; other channel counts are
+    /// not for the VLM).
+    pub fn frame(&self, header: &FrameHeader, pixels: &[u8]) {
+        if header.channels != 3 {
+            return;
+        }
+        let frame = match Frame::new(header.height as usize, header.width as usize, pixels) {
+            Ok(f) => f,
+            Err(e) => {
+                tracing::debug!(error = %e, "frame not for the VLM");
+                return;
+            }
+        };
+        if let Err(e) = self.episode.frame(header.step as i64, frame) {
+            tracing::debug!(error = %e, "frame not for the VLM");
+        }
+    }
+
+    /// At a scored check: lets the schedule fire (query `q` is environment step `q * k`) and fills
+    /// the verdict's VLM fields and the combined alarm. Never waits.
+    pub fn on_check(&self, query_index: u64, verdict: &mut Verdict) {
+        self.episode.tick(query_index.saturating_mul(self.k).min(i64::MAX as u64) as i64);
+        let status = self.episode.status();
+        verdict.vlm_status = status.state.into();
+        verdict.vlm_answer_unix_ns = status.answered_unix_ns;
+        verdict.flags |= verdict_flags::VLM;
+        if status.alarm {
+            verdict.flags |= verdict_flags::VLM_ALARM;
+        }
+        let stac = verdict.flags & verdict_flags::UNCALIBRATED == 0 && verdict.alarm_mask & verdict.alarm_detectors != 0;
+        let alarm = match self.combine {
+            Combine::Or => stac || status.alarm,
+            Combine::And => stac && status.alarm,
+        };
+        if alarm {
+            verdict.flags |= verdict_flags::ALARM;
+        } else {
+            verdict.flags &= !verdict_flags::ALARM;
+        }
+    }
+}
+
+/// The record of an episode's answers so far.
+pub fn record_of(task: &str, episode: &VlmEpisode) -> VlmRecord {
+    VlmRecord::new(task, episode.status(), episode.answers())
+}
+
+/// The JSON answer to a `VLM_ANSWERS` request.
+pub fn reply(episode_id: u64, found: Result<(&str, &VlmEpisode, bool), (u32, String)>) -> Vec<u8> {
+    let reply = match found {
+        Ok((task, episode, open)) => {
+            VlmReply { error: 0, message: String::new(), episode_id, open, record: Some(record_of(task, episode)) }
+        }
+        Err((error, message)) => VlmReply { error, message, episode_id, open: false, record: None },
+    };
+    serde_json::to_vec(&reply).unwrap_or_else(|e| {
+        format!(r#"{{"error":{},"message":"cannot encode the answers: {e}","episode_id":{episode_id}}}"#, error_code::INTERNAL)
+            .into_bytes()
+    })
+}
+
+/// Reference frames of every task whose prompts need them, from its recorded successful episodes.
+fn load_references(
+    config: &VlmConfig,
+    section: &VlmSection,
+    recording_dir: Option<&Path>,
+) -> HashMap<String, Arc<ReferenceFrames>> {
+    let needs = |task: &str| {
+        config.task_settings(task).variants.iter().any(|v| v.needs_success_video() || v.needs_goal_images())
+    };
+    let root = crate::config::optional_dir(&section.references_dir).or(recording_dir);
+    // Tasks named anywhere, plus every task folder of the references root (for `[task]` defaults).
+    let mut tasks: Vec<String> = config.tasks.keys().chain(section.tasks.keys()).cloned().collect();
+    if let Some(root) = root
+        && let Ok(entries) = std::fs::read_dir(root)
+    {
+        tasks.extend(entries.flatten().filter(|e| e.path().is_dir()).filter_map(|e| e.file_name().into_string().ok()));
+    }
+    tasks.sort();
+    tasks.dedup();
+    let mut out = HashMap::new();
+    for task in tasks.into_iter().filter(|t| needs(t)) {
+        let dir = match section.tasks.get(&task).and_then(|t| t.references_dir.clone()) {
+            Some(d) => d,
+            None => match root {
+                Some(r) => r.join(&task),
+                None => continue,
+            },
+        };
+        let rollouts = successful_rollouts(&dir, &task, section.reference_episodes);
+        if rollouts.is_empty() {
+            tracing::warn!(task, dir = %dir.display(), "no successful episode with frames: the task's reference prompts cannot run");
+            continue;
+        }
+        tracing::info!(task, episodes = rollouts.len(), dir = %dir.display(), "VLM reference frames loaded");
+        out.insert(task, Arc::new(ReferenceFrames::from_successful_rollouts(&rollouts)));
+    }
+    out
+}
+
+/// The frames of the newest `most` successful episodes of `task` recorded in `dir`.
+fn successful_rollouts(dir: &Path, task: &str, most: usize) -> Vec<Vec<Frame>> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut dirs: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && !p.file_name().is_some_and(|n| n.to_string_lossy().contains(".partial-")))
+        .collect();
+    dirs.sort(); // recordings are named <unix ms>-<id>: newest last
+    let mut rollouts = Vec::new();
+    for path in dirs.iter().rev() {
+        if rollouts.len() >= most {
+            break;
+        }
+        let episode = match Episode::load(path) {
+            Ok(e) => e,
+            Err(e) => {
+                tracing::debug!(dir = %path.display(), error = %e, "not a reference episode");
+                continue;
+            }
+        };
+        if episode.meta.task != task || episode.meta.success != Some(true) {
+            continue;
+        }
+        let Some(frames) = episode.frames else { continue };
+        let rollout: Vec<Frame> =
+            (0..frames.len()).filter_map(|f| Frame::new(frames.height, frames.width, frames.frame(f)).ok()).collect();
+        if !rollout.is_empty() {
+            rollouts.push(rollout);
+        }
+    }
+    rollouts.reverse(); // oldest first: the success video is the oldest of the newest few
+    rollouts
+}
