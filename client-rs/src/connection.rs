@@ -23,6 +23,7 @@ pub(crate) type Ipc = ipc_threadsafe::Service;
 pub(crate) type CheckClient = Client<Ipc, [f32], CheckHeader, Verdict, ()>;
 type ControlClient = Client<Ipc, ControlRequest, (), ControlResponse, ()>;
 type FramePublisher = Publisher<Ipc, [u8], FrameHeader>;
+type VlmClient = Client<Ipc, ControlRequest, (), [u8], ()>;
 
 /// How long one blocking wait sleeps before re-checking the response and the daemon's life.
 const WAIT_SLICE: Duration = Duration::from_millis(20);
@@ -75,6 +76,8 @@ pub(crate) struct Connection {
     pub(crate) check: CheckClient,
     frames_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>,
     pub(crate) frames: Mutex<Option<FramePublisher>>,
+    /// The `<prefix>/vlm` client, opened at the first request for VLM answers.
+    vlm: Mutex<Option<VlmClient>>,
     daemon_wake: Notifier<Ipc>,
     // Kept so the wake-up service lives as long as the connection.
     _wake_service: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
@@ -182,6 +185,7 @@ impl Connection {
             check,
             frames_service,
             frames: Mutex::new(None),
+            vlm: Mutex::new(None),
             daemon_wake,
             _wake_service: wake_service,
             wake,
@@ -250,18 +254,44 @@ impl Connection {
         H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
         R: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend + Copy,
     {
+        let receive = || -> Result<Option<R>, ClientError> {
+            Ok(pending.receive().map_err(ClientError::ipc("receiving a response"))?.map(|r| *r.payload()))
+        };
+        self.wait_with(what, receive, || pending.is_connected())
+    }
+
+    /// As [`Connection::wait`], for an answer of bytes (the VLM answers).
+    pub(crate) fn wait_bytes(
+        &self,
+        pending: &PendingResponse<Ipc, ControlRequest, (), [u8], ()>,
+        what: &str,
+    ) -> Result<Vec<u8>, ClientError> {
+        let receive = || -> Result<Option<Vec<u8>>, ClientError> {
+            Ok(pending.receive().map_err(ClientError::ipc("receiving a response"))?.map(|r| r.payload().to_vec()))
+        };
+        self.wait_with(what, receive, || pending.is_connected())
+    }
+
+    /// The wait loop: `receive` until it gives the answer, the timeout passes, or the daemon is
+    /// found dead or lets go of the request (`connected` false).
+    fn wait_with<T>(
+        &self,
+        what: &str,
+        receive: impl Fn() -> Result<Option<T>, ClientError>,
+        connected: impl Fn() -> bool,
+    ) -> Result<T, ClientError> {
         let start = Instant::now();
         let deadline = start + self.options.timeout;
         let mut next_liveness = start + LIVENESS_PERIOD;
         loop {
-            if let Some(response) = pending.receive().map_err(ClientError::ipc("receiving a response"))? {
-                return Ok(*response.payload());
+            if let Some(response) = receive()? {
+                return Ok(response);
             }
-            if !pending.is_connected() {
+            if !connected() {
                 // The server let go of the request: either the answer is in (read it once more)
                 // or the daemon dropped it (it died or restarted).
-                if let Some(response) = pending.receive().map_err(ClientError::ipc("receiving a response"))? {
-                    return Ok(*response.payload());
+                if let Some(response) = receive()? {
+                    return Ok(response);
                 }
                 return Err(ClientError::Unavailable(format!("sentineld dropped the {what} without answering")));
             }
@@ -327,6 +357,39 @@ impl Connection {
             *guard = Some(publisher);
         }
         f(guard.as_ref().expect("just created"))
+    }
+
+    /// The VLM monitor's answers of `episode_id` (open, or recently ended), from `<prefix>/vlm`.
+    pub(crate) fn vlm_answers(&self, episode_id: u64) -> Result<sentinel_core::vlm::VlmReply, ClientError> {
+        let mut guard = self.vlm.lock().unwrap_or_else(|p| p.into_inner());
+        if guard.is_none() {
+            let service = self
+                .node
+                .service_builder(&service_name(&self.names.vlm())?)
+                .request_response::<ControlRequest, [u8]>()
+                .open()
+                .map_err(|e| match e {
+                    RequestResponseOpenError::IncompatibleRequestOrResponseType => {
+                        ClientError::ProtocolMismatch(format!("{} has other message types", self.names.vlm()))
+                    }
+                    e => ClientError::Unavailable(format!("opening {} (a sentineld with VLM answers): {e:?}", self.names.vlm())),
+                })?;
+            *guard = Some(service.client_builder().create().map_err(ClientError::ipc("vlm client"))?);
+        }
+        let client = guard.as_ref().expect("just opened");
+        let mut request = self.request(op::VLM_ANSWERS);
+        request.episode_id = episode_id;
+        let pending = client.send_copy(request).map_err(ClientError::ipc("sending a VLM answers request"))?;
+        self.wake_daemon();
+        let body = self.wait_bytes(&pending, "VLM answers request")?;
+        let reply: sentinel_core::vlm::VlmReply = serde_json::from_slice(&body)
+            .map_err(|e| ClientError::ProtocolMismatch(format!("VLM answers are not the expected JSON: {e}")))?;
+        if reply.error != 0 {
+            let mut message = [0u8; sentinel_core::wire::MESSAGE_LEN];
+            sentinel_core::wire::encode_text(&mut message, &reply.message);
+            return Err(ClientError::from_wire(reply.error, &message));
+        }
+        Ok(reply)
     }
 
     /// Tells the daemon this client leaves (best effort; waits at most the timeout).

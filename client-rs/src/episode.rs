@@ -9,6 +9,8 @@ use sentinel_core::wire::{
     check_flags, control_flags, encode_text, op, success_label,
 };
 
+use sentinel_core::vlm::VlmRecord;
+
 use crate::ClientError;
 use crate::connection::{Connection, Ipc};
 
@@ -74,6 +76,22 @@ impl EpisodeSpec {
             ));
         }
         Ok(())
+    }
+}
+
+/// The VLM monitor's answers of an episode, as [`Episode::vlm_answers`] fetched them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VlmAnswers {
+    /// Whether the episode was still open (more answers may come).
+    pub open: bool,
+    /// The status and every finished query with its answers.
+    pub record: VlmRecord,
+}
+
+impl VlmAnswers {
+    /// The newest answer text (the chain of thought of the last variant that answered), if any.
+    pub fn latest_text(&self) -> Option<&str> {
+        self.record.queries.iter().rev().flat_map(|q| q.answers.iter().rev()).find_map(|a| a.text.as_deref())
     }
 }
 
@@ -318,6 +336,16 @@ impl Episode {
             None => success_label::UNKNOWN,
         };
         self.conn.control_round_trip(&r).map(|_| ())
+    }
+
+    /// The VLM monitor's answers so far (each query's full chain of thought, parsed state and
+    /// time), for display. Works while the episode is open and, for the daemon's
+    /// `vlm.keep_ended` most recent episodes, after [`Episode::end`] (a query in flight at END
+    /// still lands). `Rejected(bad_request)` when no VLM monitor watches the episode.
+    pub fn vlm_answers(&self) -> Result<VlmAnswers, ClientError> {
+        let reply = self.conn.vlm_answers(self.id)?;
+        let record = reply.record.ok_or_else(|| ClientError::ProtocolMismatch("VLM reply without answers".into()))?;
+        Ok(VlmAnswers { open: reply.open, record })
     }
 
     /// Whether [`Episode::end`] was called.

@@ -28,8 +28,9 @@ mod status;
 use std::sync::Arc;
 
 pub use connection::{ConnectOptions, DaemonLimits};
-pub use episode::{CheckBuffer, Episode, EpisodeSpec};
+pub use episode::{CheckBuffer, Episode, EpisodeSpec, VlmAnswers};
 pub use error::ClientError;
+pub use sentinel_core::vlm::{self, VlmRecord, VlmState};
 pub use sentinel_core::wire::{self, Verdict};
 pub use status::{DaemonStatus, query_status};
 

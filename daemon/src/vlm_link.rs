@@ -7,10 +7,11 @@ use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use sentinel_core::episode::Episode;
 use sentinel_core::vlm::{VlmRecord, VlmReply};
 use sentinel_core::wire::{FrameHeader, Verdict, error_code, verdict_flags};
-use sentinel_vlm::{EpisodeInfo, Frame, ReferenceFrames, VlmConfig, VlmEpisode, VlmError, VlmMonitor};
+use sentinel_vlm::{
+    EpisodeInfo, Frame, ReferenceFrames, VlmConfig, VlmEpisode, VlmError, VlmMonitor, references_from_recordings,
+};
 
 use crate::config::{Combine, VlmSection};
 
@@ -196,48 +197,13 @@ fn load_references(
                 None => continue,
             },
         };
-        let rollouts = successful_rollouts(&dir, &task, section.reference_episodes);
-        if rollouts.is_empty() {
+        let (references, episodes) = references_from_recordings(&dir, &task, section.reference_episodes);
+        if episodes == 0 {
             tracing::warn!(task, dir = %dir.display(), "no successful episode with frames: the task's reference prompts cannot run");
             continue;
         }
-        tracing::info!(task, episodes = rollouts.len(), dir = %dir.display(), "VLM reference frames loaded");
-        out.insert(task, Arc::new(ReferenceFrames::from_successful_rollouts(&rollouts)));
+        tracing::info!(task, episodes, dir = %dir.display(), "VLM reference frames loaded");
+        out.insert(task, Arc::new(references));
     }
     out
-}
-
-/// The frames of the newest `most` successful episodes of `task` recorded in `dir`.
-fn successful_rollouts(dir: &Path, task: &str, most: usize) -> Vec<Vec<Frame>> {
-    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
-    let mut dirs: Vec<PathBuf> = entries
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir() && !p.file_name().is_some_and(|n| n.to_string_lossy().contains(".partial-")))
-        .collect();
-    dirs.sort(); // recordings are named <unix ms>-<id>: newest last
-    let mut rollouts = Vec::new();
-    for path in dirs.iter().rev() {
-        if rollouts.len() >= most {
-            break;
-        }
-        let episode = match Episode::load(path) {
-            Ok(e) => e,
-            Err(e) => {
-                tracing::debug!(dir = %path.display(), error = %e, "not a reference episode");
-                continue;
-            }
-        };
-        if episode.meta.task != task || episode.meta.success != Some(true) {
-            continue;
-        }
-        let Some(frames) = episode.frames else { continue };
-        let rollout: Vec<Frame> =
-            (0..frames.len()).filter_map(|f| Frame::new(frames.height, frames.width, frames.frame(f)).ok()).collect();
-        if !rollout.is_empty() {
-            rollouts.push(rollout);
-        }
-    }
-    rollouts.reverse(); // oldest first: the success video is the oldest of the newest few
-    rollouts
 }

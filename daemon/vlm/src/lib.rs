@@ -56,7 +56,7 @@ pub use config::{ProviderKind, Schedule, TaskVlmConfig, UnparsablePolicy, VlmCon
 pub use error::{ConfigError, FrameError, RequestError, VlmError};
 pub use frames::{Frame, StampedFrame};
 pub use monitor::{VlmEpisode, VlmMonitor};
-pub use offline::{ask_once, ask_once_with_key};
+pub use offline::{ask_once, ask_once_with_key, references_from_recordings};
 pub use query::{EpisodeInfo, ReferenceFrames};
 pub use secret::ApiKey;
 pub use sentinel_core::prompts::{Assessment, PromptVariant};

@@ -1,12 +1,15 @@
 //! Asking about a recorded episode, outside the daemon (`sentinel vlm EPISODE [--at SECONDS]`).
 
 use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
+
+use sentinel_core::episode::Episode;
 
 use crate::config::VlmConfig;
 use crate::error::VlmError;
-use crate::frames::{self, StampedFrame};
-use crate::query::{self, EpisodeInfo, QueryInput};
+use crate::frames::{self, Frame, StampedFrame};
+use crate::query::{self, EpisodeInfo, QueryInput, ReferenceFrames};
 use crate::secret::ApiKey;
 use crate::status::VlmQueryRecord;
 use crate::transport::{GlobalLimits, Transport};
@@ -56,4 +59,43 @@ pub fn ask_once_with_key(
     let input = QueryInput { index: 0, step, time_s, video };
     let cache = Mutex::new(HashMap::new());
     Ok(runtime.block_on(query::run_query(&transport, task, info, &cache, input)))
+}
+
+/// Reference frames from the newest `most` successful recorded episodes of `task` in `dir` (episode
+/// folders directly inside, as `sentineld` records them under `<recording dir>/<task>/`), and how
+/// many episodes they came from. Unreadable folders, other tasks, failed or unlabelled episodes and
+/// episodes without frames are skipped.
+pub fn references_from_recordings(dir: &Path, task: &str, most: usize) -> (ReferenceFrames, usize) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return (ReferenceFrames::default(), 0) };
+    let mut dirs: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && !p.file_name().is_some_and(|n| n.to_string_lossy().contains(".partial-")))
+        .collect();
+    dirs.sort(); // sentineld names recordings <unix ms>-<id>: newest last
+    let mut rollouts = Vec::new();
+    for path in dirs.iter().rev() {
+        if rollouts.len() >= most {
+            break;
+        }
+        let episode = match Episode::load(path) {
+            Ok(e) => e,
+            Err(e) => {
+                tracing::debug!(dir = %path.display(), error = %e, "not a reference episode");
+                continue;
+            }
+        };
+        if episode.meta.task != task || episode.meta.success != Some(true) {
+            continue;
+        }
+        let Some(recorded) = episode.frames else { continue };
+        let rollout: Vec<Frame> = (0..recorded.len())
+            .filter_map(|f| Frame::new(recorded.height, recorded.width, recorded.frame(f)).ok())
+            .collect();
+        if !rollout.is_empty() {
+            rollouts.push(rollout);
+        }
+    }
+    rollouts.reverse(); // oldest first: the success video is the oldest of the newest few
+    (ReferenceFrames::from_successful_rollouts(&rollouts), rollouts.len())
 }

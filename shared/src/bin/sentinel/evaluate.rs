@@ -8,6 +8,8 @@ use anyhow::{Context, Result, bail};
 use sentinel_core::calibration::CalibrationFile;
 use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
 use sentinel_core::score::Detector;
+use sentinel_core::task::VLM_ALARM;
+use sentinel_core::vlm::VlmRecord;
 use serde_json::{Map, Value, json};
 
 use crate::batch::{self, Scored};
@@ -77,8 +79,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
 
     let results = evaluate(&calibration, &scored);
     let alarm_set: Vec<&str> = calibration.stac.alarm.iter().map(String::as_str).collect();
+    let vlm_rows = vlm_rows(&calibration, &scored, &results, &mut failures);
 
-    let json_out = to_json(&args, &calibration, &scored, &results, &failures, skipped.len());
+    let json_out = to_json(&args, &calibration, &scored, &results, &vlm_rows, &failures, skipped.len());
     match args.json.as_deref() {
         Some(p) if p.as_os_str() == "-" => println!("{}", serde_json::to_string_pretty(&json_out)?),
         other => {
@@ -131,7 +134,31 @@ pub fn run(args: Args) -> Result<ExitCode> {
                     num(m.detection_time_s),
                 ]);
             }
+            for r in &vlm_rows {
+                let m = &r.metrics;
+                t.row(vec![
+                    r.name.to_string(),
+                    "-".into(),
+                    m.tp.to_string(),
+                    m.fp.to_string(),
+                    m.tn.to_string(),
+                    m.fn_.to_string(),
+                    num(m.tpr),
+                    num(m.tnr),
+                    num(m.accuracy),
+                    num(m.balanced_accuracy),
+                    num(m.detection_time_s),
+                ]);
+            }
             print!("{}", t.render());
+            if let Some(r) = vlm_rows.first() {
+                println!(
+                    "\nvlm: the recorded VLM answers (vlm.json) of {} episode(s), alarm at the first query counted as \
+                     a failure (time asked); sentinel: {} OR vlm, the earlier alarm",
+                    r.metrics.episodes(),
+                    stac_alarm_names(&calibration).join(" OR ")
+                );
+            }
             if let Some(p) = other {
                 println!("\nwrote {}", p.display());
             }
@@ -151,6 +178,74 @@ pub fn run(args: Args) -> Result<ExitCode> {
         bail!("{} input(s) could not be processed (--strict)", failures.len());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A detector row that is not a calibrated score: `vlm` and the combined `sentinel`.
+pub struct CombinedResult {
+    pub name: &'static str,
+    pub metrics: DetectionMetrics,
+    /// Per scored episode (same order): seconds to the first alarm (`None` also for episodes
+    /// without VLM answers, which these rows leave out).
+    pub first_alarm_s: Vec<Option<f64>>,
+}
+
+/// The task's STAC alarm detectors (the calibration's alarm list without `vlm`).
+fn stac_alarm_names(calibration: &CalibrationFile) -> Vec<&str> {
+    calibration.stac.alarm.iter().map(String::as_str).filter(|n| *n != VLM_ALARM).collect()
+}
+
+/// The `vlm` and `sentinel` rows, over the episodes whose recordings hold VLM answers; none when
+/// no episode does. Sentinel = the task's STAC alarm detectors OR the VLM, detected at the earlier.
+fn vlm_rows(
+    calibration: &CalibrationFile,
+    scored: &[Scored],
+    results: &[DetectorResult],
+    failures: &mut Vec<batch::Failure>,
+) -> Vec<CombinedResult> {
+    let records: Vec<Option<VlmRecord>> = scored
+        .iter()
+        .map(|s| match VlmRecord::load(&s.path) {
+            Ok(r) => r,
+            Err(e) => {
+                eprintln!("warning: {e}");
+                failures.push(batch::Failure { path: s.path.clone(), error: e.to_string() });
+                None
+            }
+        })
+        .collect();
+    let with = records.iter().filter(|r| r.is_some()).count();
+    if with == 0 {
+        return Vec::new();
+    }
+    if with < scored.len() {
+        eprintln!("warning: {} of {} episodes hold no VLM answers (vlm.json); the vlm and sentinel rows leave them out", scored.len() - with, scored.len());
+    }
+    let stac: Vec<&DetectorResult> =
+        results.iter().filter(|r| stac_alarm_names(calibration).contains(&r.detector.to_string().as_str())).collect();
+    let (mut vlm, mut sentinel) = (Vec::new(), Vec::new());
+    let (mut vlm_first, mut sentinel_first) = (Vec::new(), Vec::new());
+    for (i, (s, record)) in scored.iter().zip(&records).enumerate() {
+        let (Some(success), Some(record)) = (s.meta.success, record) else {
+            vlm_first.push(None);
+            sentinel_first.push(None);
+            continue;
+        };
+        let v = record.first_failure_s();
+        let stac_first = stac.iter().filter_map(|r| r.first_alarm_s[i]).reduce(f64::min);
+        let both = [v, stac_first].into_iter().flatten().reduce(f64::min);
+        vlm.push(EpisodeOutcome { success, first_alarm_s: v });
+        sentinel.push(EpisodeOutcome { success, first_alarm_s: both });
+        vlm_first.push(v);
+        sentinel_first.push(both);
+    }
+    vec![
+        CombinedResult { name: "vlm", metrics: DetectionMetrics::from_outcomes(&vlm), first_alarm_s: vlm_first },
+        CombinedResult {
+            name: "sentinel",
+            metrics: DetectionMetrics::from_outcomes(&sentinel),
+            first_alarm_s: sentinel_first,
+        },
+    ]
 }
 
 /// Every calibrated detector the scored episodes have, in detector order.
@@ -191,10 +286,11 @@ fn to_json(
     calibration: &CalibrationFile,
     scored: &[Scored],
     results: &[DetectorResult],
+    vlm_rows: &[CombinedResult],
     failures: &[batch::Failure],
     skipped: usize,
 ) -> Value {
-    let detectors: Map<String, Value> = results
+    let mut detectors: Map<String, Value> = results
         .iter()
         .map(|r| {
             let mut v = serde_json::to_value(r.metrics).expect("metrics serialise");
@@ -203,12 +299,21 @@ fn to_json(
             (r.detector.to_string(), v)
         })
         .collect();
+    for r in vlm_rows {
+        let mut v = serde_json::to_value(r.metrics).expect("metrics serialise");
+        v["threshold"] = Value::Null;
+        v["episodes"] = json!(r.metrics.episodes());
+        detectors.insert(r.name.to_owned(), v);
+    }
     let per_episode: Vec<Value> = scored
         .iter()
         .enumerate()
         .map(|(i, s)| {
-            let alarms: BTreeMap<String, Option<f64>> =
-                results.iter().map(|r| (r.detector.to_string(), r.first_alarm_s[i])).collect();
+            let alarms: BTreeMap<String, Option<f64>> = results
+                .iter()
+                .map(|r| (r.detector.to_string(), r.first_alarm_s[i]))
+                .chain(vlm_rows.iter().map(|r| (r.name.to_owned(), r.first_alarm_s[i])))
+                .collect();
             let terminal: BTreeMap<String, Option<f64>> =
                 results.iter().map(|r| (r.detector.to_string(), s.scores.terminal(&r.detector))).collect();
             json!({"path": s.path, "success": s.meta.success, "queries": s.scores.queries,
