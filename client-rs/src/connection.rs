@@ -372,7 +372,10 @@ impl Connection {
                     RequestResponseOpenError::IncompatibleRequestOrResponseType => {
                         ClientError::ProtocolMismatch(format!("{} has other message types", self.names.vlm()))
                     }
-                    e => ClientError::Unavailable(format!("opening {} (a sentineld with VLM answers): {e:?}", self.names.vlm())),
+                    e => ClientError::Unavailable(format!(
+                        "opening {} (a sentineld with VLM answers): {e:?}",
+                        self.names.vlm()
+                    )),
                 })?;
             *guard = Some(service.client_builder().create().map_err(ClientError::ipc("vlm client"))?);
         }

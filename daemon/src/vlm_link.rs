@@ -137,7 +137,8 @@ impl EpisodeVlm {
         if status.alarm {
             verdict.flags |= verdict_flags::VLM_ALARM;
         }
-        let stac = verdict.flags & verdict_flags::UNCALIBRATED == 0 && verdict.alarm_mask & verdict.alarm_detectors != 0;
+        let stac =
+            verdict.flags & verdict_flags::UNCALIBRATED == 0 && verdict.alarm_mask & verdict.alarm_detectors != 0;
         let alarm = match self.combine {
             Combine::Or => stac || status.alarm,
             Combine::And => stac && status.alarm,
@@ -164,8 +165,11 @@ pub fn reply(episode_id: u64, found: Result<(&str, &VlmEpisode, bool), (u32, Str
         Err((error, message)) => VlmReply { error, message, episode_id, open: false, record: None },
     };
     serde_json::to_vec(&reply).unwrap_or_else(|e| {
-        format!(r#"{{"error":{},"message":"cannot encode the answers: {e}","episode_id":{episode_id}}}"#, error_code::INTERNAL)
-            .into_bytes()
+        format!(
+            r#"{{"error":{},"message":"cannot encode the answers: {e}","episode_id":{episode_id}}}"#,
+            error_code::INTERNAL
+        )
+        .into_bytes()
     })
 }
 

@@ -147,7 +147,6 @@ pub struct VlmQueryRecord {
     pub answers: Vec<VlmAnswer>,
 }
 
-
 /// Everything the VLM monitor said about one episode: `vlm.json` in a recording, and the body of
 /// the daemon's answer to a client asking for the answers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

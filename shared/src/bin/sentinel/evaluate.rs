@@ -218,7 +218,11 @@ fn vlm_rows(
         return Vec::new();
     }
     if with < scored.len() {
-        eprintln!("warning: {} of {} episodes hold no VLM answers (vlm.json); the vlm and sentinel rows leave them out", scored.len() - with, scored.len());
+        eprintln!(
+            "warning: {} of {} episodes hold no VLM answers (vlm.json); the vlm and sentinel rows leave them out",
+            scored.len() - with,
+            scored.len()
+        );
     }
     let stac: Vec<&DetectorResult> =
         results.iter().filter(|r| stac_alarm_names(calibration).contains(&r.detector.to_string().as_str())).collect();
