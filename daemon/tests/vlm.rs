@@ -65,7 +65,7 @@ fn frame_and_check(episode: &mut Episode, q: usize) -> Result<Verdict, ClientErr
 
 /// Checks until the VLM's failure shows in a verdict (the answer arrives on the monitor's threads).
 fn run_until_vlm_failure(episode: &mut Episode) -> (usize, Verdict) {
-    let mut q = 0;
+    let mut q = episode.next_query() as usize;
     let mut last = None;
     wait_until(LONG, "a verdict carrying the VLM's failure", || {
         let v = frame_and_check(episode, q).expect("checks keep being answered");
@@ -139,7 +139,11 @@ fn vlm_failure_reaches_verdicts_the_combined_alarm_the_client_and_the_recording(
     assert!(first.answers[0].text.as_deref().unwrap().contains("Analysis: 12 out of 30 seconds"));
     // The video: I_0, I_8 and the newest frame by then (step 16, unless its frame was drained
     // after the check).
-    assert!(first.video_steps.first() == Some(&0) && first.video_steps.last() >= Some(&8), "{first:?}");
+    assert!(
+        first.video_steps.first() == Some(&0) && first.video_steps.last() >= Some(&8),
+        "{first:?}\n{}",
+        daemon.log()
+    );
 
     // The prompt carried the episode's description, time limit and time.
     let seen = server.seen();
