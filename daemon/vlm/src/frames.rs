@@ -79,10 +79,10 @@ impl FrameStore {
 
     /// Adds the frame of `step`; steps must increase.
     pub fn push(&mut self, step: i64, frame: Frame) -> Result<(), FrameError> {
-        if let Some(previous) = self.newest.as_ref().map(|f| f.step) {
-            if step <= previous {
-                return Err(FrameError::OutOfOrder { step, previous });
-            }
+        if let Some(previous) = self.newest.as_ref().map(|f| f.step)
+            && step <= previous
+        {
+            return Err(FrameError::OutOfOrder { step, previous });
         }
         let on_grid = match self.grid.last() {
             None => true,
@@ -105,10 +105,10 @@ impl FrameStore {
     /// `max_frames` (0: no limit) keeping the first and the newest.
     pub fn video(&self, max_frames: usize) -> Vec<StampedFrame> {
         let mut video: Vec<StampedFrame> = self.grid.clone();
-        if let Some(newest) = &self.newest {
-            if video.last().map(|f| f.step) != Some(newest.step) {
-                video.push(newest.clone());
-            }
+        if let Some(newest) = &self.newest
+            && video.last().map(|f| f.step) != Some(newest.step)
+        {
+            video.push(newest.clone());
         }
         thin(video, max_frames)
     }
