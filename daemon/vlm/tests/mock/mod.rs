@@ -372,10 +372,10 @@ fn check(
                 }
                 Some("image_url") => {
                     let url = part["image_url"]["url"].as_str().ok_or_else(|| bad("image_url without url".into()))?;
-                    if let Some(detail) = &expect.detail {
-                        if part["image_url"]["detail"] != detail.as_str() {
-                            return Err(bad(format!("detail {}", part["image_url"]["detail"])));
-                        }
+                    if let Some(detail) = &expect.detail
+                        && part["image_url"]["detail"] != detail.as_str()
+                    {
+                        return Err(bad(format!("detail {}", part["image_url"]["detail"])));
                     }
                     url.strip_prefix("data:image/jpeg;base64,")
                         .ok_or_else(|| bad("image url is not a base64 JPEG data URL".into()))?
