@@ -14,11 +14,12 @@ quick=0
 [[ "${1:-}" == "--quick" ]] && quick=1
 
 "$root/scripts/setup.sh"
-"$root/scripts/demo-offline.sh"
+[[ -n "${SENTINEL_DEMO_LIVE_ONLY:-}" ]] || "$root/scripts/demo-offline.sh"
 
 echo
 echo "== live: building sentineld, the sentinel CLI and the synthetic policy (release)"
-cargo build --release --quiet -p sentineld -p sentinel-core --bin sentinel -p sentinel-client --example synthetic_policy
+cargo build --release --quiet -p sentineld -p sentinel-core --bins
+cargo build --release --quiet -p sentinel-client --example synthetic_policy
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 out="$root/examples-out/live"
 rm -rf "$out" && mkdir -p "$out/recordings" "$out/calibration"
