@@ -122,36 +122,10 @@ pub fn run(args: Args) -> Result<ExitCode> {
             for r in &results {
                 let name = r.detector.to_string();
                 let mark = if alarm_set.contains(&name.as_str()) { " *" } else { "" };
-                let m = &r.metrics;
-                t.row(vec![
-                    format!("{name}{mark}"),
-                    num(Some(r.threshold)),
-                    m.tp.to_string(),
-                    m.fp.to_string(),
-                    m.tn.to_string(),
-                    m.fn_.to_string(),
-                    num(m.tpr),
-                    num(m.tnr),
-                    num(m.accuracy),
-                    num(m.balanced_accuracy),
-                    num(m.detection_time_s),
-                ]);
+                t.row(metrics_row(format!("{name}{mark}"), num(Some(r.threshold)), &r.metrics));
             }
             for r in &vlm_rows {
-                let m = &r.metrics;
-                t.row(vec![
-                    r.name.to_string(),
-                    "-".into(),
-                    m.tp.to_string(),
-                    m.fp.to_string(),
-                    m.tn.to_string(),
-                    m.fn_.to_string(),
-                    num(m.tpr),
-                    num(m.tnr),
-                    num(m.accuracy),
-                    num(m.balanced_accuracy),
-                    num(m.detection_time_s),
-                ]);
+                t.row(metrics_row(r.name.to_string(), "-".into(), &r.metrics));
             }
             out!("{}", t.render());
             if let Some(r) = vlm_rows.first() {
@@ -343,4 +317,21 @@ fn to_json(
 /// JSON has no infinity: an infinite threshold is written as the string "inf".
 fn finite_or_string(v: f64) -> Value {
     if v.is_finite() { json!(v) } else { json!(if v > 0.0 { "inf" } else { "-inf" }) }
+}
+
+/// One row of the detection table: name, threshold, then the metrics.
+fn metrics_row(name: String, threshold: String, m: &DetectionMetrics) -> Vec<String> {
+    vec![
+        name,
+        threshold,
+        m.tp.to_string(),
+        m.fp.to_string(),
+        m.tn.to_string(),
+        m.fn_.to_string(),
+        num(m.tpr),
+        num(m.tnr),
+        num(m.accuracy),
+        num(m.balanced_accuracy),
+        num(m.detection_time_s),
+    ]
 }
