@@ -224,16 +224,7 @@ impl Connection {
         let pending = self.control.send_copy(*request).map_err(ClientError::ipc("sending a control request"))?;
         self.wake_daemon();
         let answer = self.wait(&pending, "control request")?;
-        if answer.error != 0 {
-            return Err(ClientError::from_wire(answer.error, &answer.message));
-        }
-        if answer.protocol_version != PROTOCOL_VERSION {
-            return Err(ClientError::ProtocolMismatch(format!(
-                "sentineld speaks protocol {}, this client {PROTOCOL_VERSION}",
-                answer.protocol_version
-            )));
-        }
-        Ok(answer)
+        check_control_answer(answer)
     }
 
     /// Wakes the daemon after a send.
@@ -402,4 +393,19 @@ impl Connection {
             let _ = self.wait(&pending, "bye");
         }
     }
+}
+
+/// A control answer as a result: its wire error as a typed error, another protocol version
+/// as [`ClientError::ProtocolMismatch`].
+pub(crate) fn check_control_answer(answer: ControlResponse) -> Result<ControlResponse, ClientError> {
+    if answer.error != 0 {
+        return Err(ClientError::from_wire(answer.error, &answer.message));
+    }
+    if answer.protocol_version != PROTOCOL_VERSION {
+        return Err(ClientError::ProtocolMismatch(format!(
+            "sentineld speaks protocol {}, this client {PROTOCOL_VERSION}",
+            answer.protocol_version
+        )));
+    }
+    Ok(answer)
 }

@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use sentinel_core::wire::{ControlRequest, ControlResponse, PROTOCOL_VERSION, ServiceNames, op};
+use sentinel_core::wire::{ControlRequest, ControlResponse, ServiceNames, op};
 
 use crate::ClientError;
 use crate::connection::Ipc;
@@ -76,16 +76,7 @@ pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, Cli
     let deadline = Instant::now() + timeout;
     loop {
         if let Some(answer) = pending.receive().map_err(ClientError::ipc("receiving the status"))? {
-            let answer = *answer.payload();
-            if answer.error != 0 {
-                return Err(ClientError::from_wire(answer.error, &answer.message));
-            }
-            if answer.protocol_version != PROTOCOL_VERSION {
-                return Err(ClientError::ProtocolMismatch(format!(
-                    "sentineld speaks protocol {}",
-                    answer.protocol_version
-                )));
-            }
+            let answer = crate::connection::check_control_answer(*answer.payload())?;
             return Ok(DaemonStatus::from(&answer));
         }
         if Instant::now() >= deadline {
