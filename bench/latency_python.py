@@ -14,9 +14,9 @@ Modes (the Rust harness calls the first three; see docs/latency.md):
   latency_python.py --prefix PREFIX [--config pusht] [--queries 300] [--rate-hz 10]
       standalone: checks against an already running sentineld and prints percentiles.
 
-The Python client API used is the one of issue 4: sentinel.connect(prefix=..., timeout_s=...),
-mon.episode(task=..., ...) as a context manager, ep.loan() -> writable float32 [B, h, A] view,
-ep.check(buf) -> verdict carrying the daemon's compute time.
+The Python client API used (docs/python-client.md): sentinel.connect(prefix=..., timeout_s=...),
+mon.episode(task, h=, k=, batch=, action_dim=, rate_hz=) as a context manager, ep.loan() ->
+writable float32 [B, h, A] view onto shared memory, ep.check(buf) -> Verdict with compute_us.
 """
 import argparse
 import contextlib
@@ -44,9 +44,9 @@ def probe():
     except Exception as e:  # ImportError, or a broken build
         print(f"skip: the Python client (package `sentinel`) is not importable here: {e!r}")
         return 0
-    missing = [n for n in ("connect",) if not hasattr(sentinel, n)]
+    missing = [n for n in ("connect", "Monitor", "Episode", "Verdict") if not hasattr(sentinel, n)]
     if missing:
-        print(f"skip: package `sentinel` lacks {', '.join(missing)} (not the issue-4 API)")
+        print(f"skip: package `sentinel` lacks {', '.join(missing)} (a different client version)")
         return 0
     print("ok")
     return 0
@@ -91,24 +91,13 @@ def in_process(jobs_path, out_path):
     return 0
 
 
-def compute_us(verdict):
-    """The daemon's compute time from a verdict (tolerant of the final attribute name)."""
-    for name in ("compute_us", "compute_time_us"):
-        if hasattr(verdict, name):
-            return float(getattr(verdict, name))
-    for name in ("compute_s", "compute_time_s"):
-        if hasattr(verdict, name):
-            return float(getattr(verdict, name)) * 1e6
-    return float("nan")
-
-
 def open_episodes(stack, mon, cfg, episodes, rate_hz):
     eps = []
     for _ in range(episodes):
         ep = mon.episode(
-            task=cfg["name"],
-            horizon=cfg["horizon"],
-            exec_horizon=cfg["exec"],
+            cfg["name"],
+            h=cfg["horizon"],
+            k=cfg["exec"],
             batch=cfg["batch"],
             action_dim=cfg["action_dim"],
             rate_hz=rate_hz,
@@ -127,7 +116,7 @@ def check_once(ep, batch, samples):
     rtt = (time.perf_counter_ns() - t) / 1e3
     if samples is not None:
         samples["rtt_us"].append(rtt)
-        samples["compute_us"].append(compute_us(v))
+        samples["compute_us"].append(v.compute_us)
 
 
 def client(plan_path):

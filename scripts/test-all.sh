@@ -1,22 +1,25 @@
 #!/usr/bin/env bash
 # Sets up a fresh machine and runs every test of the project: formatting and lints, the Rust
 # unit, property and integration tests (which start real `sentineld` processes under unique
-# service-name prefixes), then the Python tests against NumPy.
+# service-name prefixes), the simulated domain's (MuJoCo + the trained diffusion policy, a short
+# end-to-end demo through a real daemon), then the Python tests against NumPy.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
 "$root/scripts/setup.sh"
+"$root/scripts/fetch-mujoco.sh"
 python="$root/.venv/bin/python"
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
-# sim/ (MuJoCo + candle) is work in progress with its own script, scripts/test-sim.sh.
 echo "== cargo clippy"
-cargo clippy --workspace --exclude sentinel-sim --all-targets -- -D warnings
+cargo clippy --workspace --all-targets -- -D warnings
 echo "== cargo test"
 cargo build --bins
 cargo test
+# sim/ is not a default member (it needs the MuJoCo library fetched above).
+cargo test -p sentinel-sim
 
 echo "== python tests"
 export SENTINEL_BIN="$root/target/debug/sentinel" SENTINELD_BIN="$root/target/debug/sentineld"

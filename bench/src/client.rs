@@ -25,11 +25,26 @@ struct Loop {
     echo: Option<EchoClient>,
     workspaces: Vec<StacWorkspace>,
     samples: ClientSamples,
+    /// The camera frame published before each check (when the plan says so).
+    frame: Vec<u8>,
 }
+
+/// Side of the published camera frames (the paper's 224 x 224 RGB).
+const FRAME_SIDE: usize = 224;
 
 impl Loop {
     fn check(&mut self, e: usize, q: usize, record: bool) -> Result<()> {
         let episode = &mut self.episodes[e];
+        if self.plan.frames {
+            // A different picture each query (a moving square), so no encoder sees repeats.
+            self.frame.fill(200);
+            let at = (q * 7) % (FRAME_SIDE - 16);
+            for row in at..at + 16 {
+                self.frame[(row * FRAME_SIDE + at) * 3..(row * FRAME_SIDE + at + 16) * 3].fill(30);
+            }
+            let step = (q * self.plan.config.exec) as u64;
+            episode.frame(step, FRAME_SIDE, FRAME_SIDE, 3, &self.frame).context("publishing a frame")?;
+        }
         let mut buffer = episode.loan(false).context("loaning a check buffer")?;
         buffer.batch_mut().copy_from_slice(pool_batch(&self.pool, self.payload_len, e, q));
         let start = Instant::now();
@@ -123,6 +138,11 @@ pub fn run_client_process(plan_path: &std::path::Path) -> Result<()> {
         for _ in 0..plan.episodes {
             let mut spec = EpisodeSpec::new(&config.name, config.horizon, config.exec, config.batch, config.action_dim);
             spec.rate_hz = plan.rate_hz;
+            if plan.frames {
+                spec.description = "push the T-shaped block onto the target".into();
+                // The VLM monitor needs the episode's time limit; longer than the case runs.
+                spec.time_limit_s = Some(3600.0);
+            }
             episodes.push(monitor.begin(spec).context("beginning an episode")?);
         }
         (Some(monitor), episodes)
@@ -147,7 +167,9 @@ pub fn run_client_process(plan_path: &std::path::Path) -> Result<()> {
         floor_us: Vec::with_capacity(per_kind),
         in_process_us: Vec::with_capacity(per_kind),
     };
-    let mut state = Loop { plan, pool, payload_len, geometry, episodes, _monitor: monitor, echo, workspaces, samples };
+    let frame = if plan.frames { vec![0; FRAME_SIDE * FRAME_SIDE * 3] } else { Vec::new() };
+    let mut state =
+        Loop { plan, pool, payload_len, geometry, episodes, _monitor: monitor, echo, workspaces, samples, frame };
 
     for q in 0..state.plan.warmup {
         state.round(0, q, None, false)?;

@@ -56,6 +56,10 @@ struct Args {
     /// Do not write the CDF plots.
     #[arg(long)]
     no_plot: bool,
+    /// Skip the VLM-on case (pusht at the paced rate with the daemon's VLM monitor asking a
+    /// local model server, beside the same case with it off).
+    #[arg(long)]
+    no_vlm: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -117,6 +121,7 @@ fn main() -> Result<()> {
                 no_python: args.no_python,
                 out: args.out,
                 plot: !args.no_plot,
+                vlm: !args.no_vlm,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };
             run::run(&options).map(|_| ())

@@ -36,6 +36,10 @@ pub struct ClientPlan {
     pub echo: bool,
     /// Compute STAC in this process on the same batches.
     pub in_process: bool,
+    /// Publish a camera frame (224 x 224 RGB) before every check, as a policy feeding the
+    /// daemon's VLM monitor does.
+    #[serde(default)]
+    pub frames: bool,
     /// Longest wait for any answer, seconds.
     pub timeout_s: f64,
     /// Where to write the [`ClientSamples`] JSON.

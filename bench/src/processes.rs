@@ -67,13 +67,16 @@ impl Drop for Managed {
 
 /// The sentineld configuration of a benchmark daemon: the shipped defaults except the prefix,
 /// the wake-up mode, no calibration folder (scores are computed, no alarm is raised: the
-/// compute is the same) and no recording.
-pub fn daemon_config(prefix: &str, wake: WakeMode) -> String {
+/// compute is the same), no recording, and the VLM monitor only when `vlm_config` is given.
+pub fn daemon_config(prefix: &str, wake: WakeMode, vlm_config: Option<&Path>) -> String {
+    let vlm = vlm_config.map_or(String::new(), |p| toml_string(&p.to_string_lossy()));
     format!(
         "[service]\nprefix = {}\nwake = \"{}\"\nmax_clients = 128\nmax_episodes = 512\n\
-         [tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[log]\nfilter = \"warn\"\n",
+         [tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[log]\nfilter = \"warn\"\n\
+         [vlm]\nconfig = {}\n",
         toml_string(prefix),
-        wake.config_value()
+        wake.config_value(),
+        if vlm.is_empty() { "\"\"".to_owned() } else { vlm }
     )
 }
 
@@ -82,9 +85,16 @@ fn toml_string(s: &str) -> String {
 }
 
 /// Starts `sentineld` with its own config file in `dir`; its log goes to `dir/sentineld.log`.
-pub fn start_daemon(sentineld: &Path, dir: &Path, prefix: &str, wake: WakeMode) -> Result<Managed> {
+pub fn start_daemon(
+    sentineld: &Path,
+    dir: &Path,
+    prefix: &str,
+    wake: WakeMode,
+    vlm_config: Option<&Path>,
+) -> Result<Managed> {
     let config = dir.join("sentineld.toml");
-    std::fs::write(&config, daemon_config(prefix, wake)).with_context(|| format!("writing {}", config.display()))?;
+    std::fs::write(&config, daemon_config(prefix, wake, vlm_config))
+        .with_context(|| format!("writing {}", config.display()))?;
     let log = std::fs::File::create(dir.join("sentineld.log"))?;
     let child = Command::new(sentineld)
         .arg("--config")
@@ -227,9 +237,13 @@ mod tests {
 
     #[test]
     fn daemon_config_is_toml() {
-        let text = daemon_config("a\"b", WakeMode::BusyPoll);
+        let text = daemon_config("a\"b", WakeMode::BusyPoll, None);
         let v: toml::Value = toml::from_str(&text).unwrap();
         assert_eq!(v["service"]["prefix"].as_str(), Some("a\"b"));
         assert_eq!(v["service"]["wake"].as_str(), Some("busy_poll"));
+        assert_eq!(v["vlm"]["config"].as_str(), Some(""));
+        let text = daemon_config("p", WakeMode::Event, Some(Path::new("/tmp/x \"y\".toml")));
+        let v: toml::Value = toml::from_str(&text).unwrap();
+        assert_eq!(v["vlm"]["config"].as_str(), Some("/tmp/x \"y\".toml"));
     }
 }

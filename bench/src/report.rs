@@ -34,6 +34,9 @@ pub struct Run {
     pub daemon_cpu_percent: Option<f64>,
     /// sentineld's `service.wake` (and the echo's).
     pub wake: String,
+    /// Whether the daemon's VLM monitor was on (frames sent, the model asked).
+    #[serde(default)]
+    pub vlm: bool,
     /// Concurrent episodes per client process.
     pub episodes_per_client: usize,
     /// How the queries were paced.
@@ -109,6 +112,7 @@ pub fn table(runs: &[Run]) -> String {
         "config",
         "client",
         "wake",
+        "vlm",
         "rate",
         "cl",
         "ep",
@@ -141,6 +145,7 @@ pub fn table(runs: &[Run]) -> String {
             r.config.clone(),
             r.client.clone(),
             r.wake.clone(),
+            vlm_cell(r.vlm).into(),
             r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
             r.clients.to_string(),
             r.episodes_per_client.to_string(),
@@ -169,7 +174,7 @@ pub fn table(runs: &[Run]) -> String {
         let line: Vec<String> = row
             .iter()
             .enumerate()
-            .map(|(c, v)| if c < 3 { format!("{v:<w$}", w = widths[c]) } else { format!("{v:>w$}", w = widths[c]) })
+            .map(|(c, v)| if c < 4 { format!("{v:<w$}", w = widths[c]) } else { format!("{v:>w$}", w = widths[c]) })
             .collect();
         let _ = writeln!(out, "{}", line.join("  ").trim_end());
         if i == 0 {
@@ -185,16 +190,17 @@ pub fn table(runs: &[Run]) -> String {
 /// The table in Markdown (for docs/latency.md).
 pub fn markdown_table(runs: &[Run]) -> String {
     let mut out = String::from(
-        "| config | client | wake | rate | clients | ep/client | queries | rtt p50 / p99 / p99.9 / max | floor p50 / p99 / p99.9 / max | added p50 / p99 / p99.9 | daemon compute p50 / p99 | in-process p50 / p99 | daemon CPU % |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| config | client | wake | vlm | rate | clients | ep/client | queries | rtt p50 / p99 / p99.9 / max | floor p50 / p99 / p99.9 / max | added p50 / p99 / p99.9 | daemon compute p50 / p99 | in-process p50 / p99 | daemon CPU % |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in runs {
         let q = |p: &Option<Percentiles>, n: usize| quad(p)[..n].join(" / ");
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.config,
             r.client,
             r.wake,
+            vlm_cell(r.vlm),
             r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
             r.clients,
             r.episodes_per_client,
@@ -210,9 +216,15 @@ pub fn markdown_table(runs: &[Run]) -> String {
     out
 }
 
+fn vlm_cell(on: bool) -> &'static str {
+    if on { "on" } else { "off" }
+}
+
+/// The event-driven 10 Hz run of `config` (VLM off: the targets are about STAC's part).
 fn find<'a>(runs: &'a [Run], config: &str, client: &str, clients: usize) -> Option<&'a Run> {
     runs.iter().find(|r| {
-        r.config == config
+        !r.vlm
+            && r.config == config
             && r.client == client
             && r.clients == clients
             && r.wake == "event"

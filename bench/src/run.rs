@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -15,6 +16,7 @@ use crate::processes::{self, ClientProcess, Managed};
 use crate::report::{Report, Run};
 use crate::stats::Percentiles;
 use crate::{machine, pool, python, report};
+use sentinel_vlm::local_provider::{ANSWER_OK, LocalVlmProvider};
 
 /// Which wake-up modes run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -59,6 +61,8 @@ pub struct Options {
     pub out: PathBuf,
     /// Write the CDF plots.
     pub plot: bool,
+    /// Also run pusht at the paced rate with the VLM monitor on (a local model server).
+    pub vlm: bool,
     /// The command line, for the report.
     pub command: String,
 }
@@ -98,7 +102,15 @@ pub struct Case {
     pub queries: usize,
     /// Wake-up mode of the daemon and the echo.
     pub wake: WakeMode,
+    /// The daemon's VLM monitor is on (asking a local model server) and the client publishes
+    /// a camera frame before every check.
+    pub vlm: bool,
 }
+
+/// How long the local model server takes to answer (a hosted VLM takes seconds).
+const VLM_ANSWER_LATENCY: Duration = Duration::from_secs(1);
+/// Frames of the episode's video sent per VLM request.
+const VLM_MAX_FRAMES: usize = 16;
 
 /// Warm-up queries per episode (query 0 computes no distance; the first loans map memory).
 const WARMUP: usize = 3;
@@ -123,65 +135,47 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         WakeSelection::Both => &[WakeMode::Event, WakeMode::BusyPoll],
     };
     let crowd = configs.iter().find(|c| c.name == "pusht").or(configs.first()).cloned();
+    let rust = |config: &BenchConfig, rate_hz, clients, episodes, queries, wake| Case {
+        config: config.clone(),
+        client: ClientKind::Rust,
+        rate_hz,
+        clients,
+        episodes,
+        queries,
+        wake,
+        vlm: false,
+    };
     let mut cases = Vec::new();
     for &wake in wakes {
         for config in &configs {
-            let queries = paced_queries(1);
-            cases.push(Case {
-                config: config.clone(),
-                client: ClientKind::Rust,
-                rate_hz: rate,
-                clients: 1,
-                episodes,
-                queries,
-                wake,
-            });
+            cases.push(rust(config, rate, 1, episodes, paced_queries(1), wake));
         }
         if options.back_to_back {
             for config in &configs {
                 let queries = options.queries.unwrap_or(if options.quick { 100 } else { FULL_QUERIES });
-                cases.push(Case {
-                    config: config.clone(),
-                    client: ClientKind::Rust,
-                    rate_hz: None,
-                    clients: 1,
-                    episodes: 1,
-                    queries,
-                    wake,
-                });
+                cases.push(rust(config, None, 1, 1, queries, wake));
             }
         }
         if let Some(config) = &crowd {
             for &n in options.clients.iter().filter(|&&n| n > 1) {
                 let queries =
                     options.queries.unwrap_or(if options.quick { 20 } else { FULL_QUERIES.div_ceil(n).max(100) });
-                cases.push(Case {
-                    config: config.clone(),
-                    client: ClientKind::Rust,
-                    rate_hz: rate,
-                    clients: n,
-                    episodes: 1,
-                    queries,
-                    wake,
-                });
+                cases.push(rust(config, rate, n, 1, queries, wake));
             }
         }
+    }
+    // VLM on, beside the same case with it off: pusht, one client, paced, event-driven.
+    if options.vlm
+        && options.wake != WakeSelection::BusyPoll
+        && let Some(config) = &crowd
+    {
+        cases.push(Case { vlm: true, ..rust(config, rate, 1, episodes, paced_queries(1), WakeMode::Event) });
     }
     if options.wake == WakeSelection::Default
         && !options.quick
         && let Some(config) = &crowd
     {
-        let queries = paced_queries(1);
-        let wake = WakeMode::BusyPoll;
-        cases.push(Case {
-            config: config.clone(),
-            client: ClientKind::Rust,
-            rate_hz: rate,
-            clients: 1,
-            episodes,
-            queries,
-            wake,
-        });
+        cases.push(rust(config, rate, 1, episodes, paced_queries(1), WakeMode::BusyPoll));
     }
     Ok(cases)
 }
@@ -192,6 +186,8 @@ struct Merged {
     samples: ClientSamples,
     cpu_percent: Option<f64>,
     note: Option<String>,
+    /// What the local model server saw, for VLM-on cases.
+    vlm: Option<String>,
 }
 
 impl Merged {
@@ -294,6 +290,7 @@ fn run_clients(
 fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Option<&Path>) -> Result<Merged> {
     let prefix = processes::unique_prefix(&case.config.name);
     let plan = |index: usize, sentinel: bool, echo: bool, in_process: bool, phase: f64| ClientPlan {
+        frames: sentinel && case.vlm,
         prefix: prefix.clone(),
         client_index: index,
         config: case.config.clone(),
@@ -315,10 +312,26 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     };
     let daemon_dir = dir.join("daemon");
     std::fs::create_dir_all(&daemon_dir)?;
-    let start_daemon = || processes::start_daemon(&options.sentineld, &daemon_dir, &prefix, case.wake);
+    // With the VLM on, a local model server answers the daemon's requests.
+    let provider = if case.vlm {
+        let provider = LocalVlmProvider::start(VLM_ANSWER_LATENCY, ANSWER_OK).context("starting the local VLM")?;
+        // The busiest schedule: every query asks while none of the episode's requests is in flight.
+        let config = format!(
+            "{}[retry]\ntimeout_s = 30\nretries = 0\n[limits]\nmax_concurrent = 64\nrequests_per_minute = 100000\n\
+             [task]\nschedule = \"every_query\"\ncalls_per_episode = 100000\nmax_frames = {VLM_MAX_FRAMES}\n",
+            provider.provider_toml()
+        );
+        std::fs::write(daemon_dir.join("vlm.toml"), config)?;
+        Some(provider)
+    } else {
+        None
+    };
+    let vlm_config = provider.as_ref().map(|_| daemon_dir.join("vlm.toml"));
+    let start_daemon =
+        || processes::start_daemon(&options.sentineld, &daemon_dir, &prefix, case.wake, vlm_config.as_deref());
     let with_log = |e: anyhow::Error| e.context(format!("sentineld log:\n{}", processes::daemon_log(&daemon_dir)));
 
-    match (case.client, case.wake) {
+    let mut merged = match (case.client, case.wake) {
         (ClientKind::Rust, WakeMode::Event) => {
             let mut daemon = start_daemon()?;
             let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
@@ -359,7 +372,25 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
             ];
             run_clients(specs, dir, python, Some(&mut daemon), budget).map_err(with_log)
         }
+    }?;
+    if let Some(p) = &provider {
+        let c = &p.counters;
+        let (received, rejected) = (c.received.load(Ordering::Relaxed), c.rejected.load(Ordering::Relaxed));
+        merged.vlm = Some(format!(
+            "{received} VLM requests ({} images), {} answered while measuring, {rejected} rejected",
+            c.images.load(Ordering::Relaxed),
+            c.answered.load(Ordering::Relaxed)
+        ));
+        if received == 0 || rejected > 0 {
+            let log = processes::daemon_log(&daemon_dir);
+            let tail: Vec<&str> = log.lines().rev().take(5).collect();
+            merged.note = Some(
+                merged.note.map_or(String::new(), |n| n + "; ")
+                    + &format!("the VLM path did not run as configured; sentineld's log ends: {}", tail.join(" | ")),
+            );
+        }
     }
+    Ok(merged)
 }
 
 fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Option<String>) -> Run {
@@ -369,6 +400,13 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
     let mut pacing = pacing_text(case.rate_hz, case.episodes);
     if case.client == ClientKind::Python {
         pacing.push_str("; in_process_us: NumPy + scikit-learn, back to back");
+    }
+    if let Some(vlm) = &merged.vlm {
+        pacing.push_str(&format!(
+            "; VLM on: a frame before every check, the model asked at every query (one request in flight per \
+             episode, answers after {} s, {VLM_MAX_FRAMES} frames each): {vlm}",
+            VLM_ANSWER_LATENCY.as_secs_f64()
+        ));
     }
     if case.wake == WakeMode::BusyPoll {
         pacing
@@ -387,6 +425,7 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
         in_process_us: Percentiles::of(in_process.unwrap_or(&s.in_process_us)),
         daemon_cpu_percent: merged.cpu_percent,
         wake: case.wake.config_value().into(),
+        vlm: case.vlm,
         episodes_per_client: case.episodes,
         pacing,
         note,
@@ -397,7 +436,14 @@ fn panel(run: &Run, merged: &Merged, in_process: Option<&[f64]>) -> Panel {
     let s = &merged.samples;
     let rate = run.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz"));
     Panel {
-        title: format!("{} {} {rate} x{} ({})", run.config, run.client, run.clients, run.wake),
+        title: format!(
+            "{} {} {rate} x{} ({}{})",
+            run.config,
+            run.client,
+            run.clients,
+            run.wake,
+            if run.vlm { ", VLM on" } else { "" }
+        ),
         series: vec![
             ("round trip", s.rtt_us.clone()),
             ("floor (iceoryx2 echo)", s.floor_us.clone()),
@@ -471,6 +517,7 @@ pub fn run(options: &Options) -> Result<Report> {
                             episodes: options.episodes.unwrap_or(5),
                             queries: queries.unwrap_or(30),
                             wake: WakeMode::Event,
+                            vlm: false,
                         });
                     }
                 }
@@ -485,7 +532,7 @@ pub fn run(options: &Options) -> Result<Report> {
     let total = cases.len();
     for (i, case) in cases.iter().enumerate() {
         eprintln!(
-            "sentinel-bench: [{}/{total}] {} {} {} x{} clients x{} episodes x{} queries ({})",
+            "sentinel-bench: [{}/{total}] {} {} {} x{} clients x{} episodes x{} queries ({}{})",
             i + 1,
             case.config.name,
             case.client.name(),
@@ -493,7 +540,8 @@ pub fn run(options: &Options) -> Result<Report> {
             case.clients,
             case.episodes,
             case.queries,
-            case.wake.config_value()
+            case.wake.config_value(),
+            if case.vlm { ", VLM on" } else { "" }
         );
         let dir = work.path().join(format!("case-{i}"));
         std::fs::create_dir_all(&dir)?;
@@ -529,6 +577,7 @@ pub fn run(options: &Options) -> Result<Report> {
                 episodes: 0,
                 queries: 0,
                 wake: WakeMode::Event,
+                vlm: false,
             };
             let mut run = summarise(&case, &Merged::default(), times.get(name).map(Vec::as_slice), Some(note.clone()));
             run.pacing = format!(

@@ -71,13 +71,25 @@ fn tiny_run_writes_the_report() {
         assert!(matches!(run["client"].as_str(), Some("rust" | "python")), "{run}");
     }
 
-    // The Rust cases: 10 Hz x1 (2 episodes), back to back x1, 10 Hz x2 (one episode each).
+    // The Rust cases: 10 Hz x1 (2 episodes), back to back x1, 10 Hz x2 (one episode each), and
+    // 10 Hz x1 again with the VLM monitor on.
     let rust: Vec<&Value> = runs.iter().filter(|r| r["client"] == "rust").collect();
-    let shapes: Vec<(Option<f64>, u64, u64)> = rust
+    let shapes: Vec<(Option<f64>, u64, u64, bool)> = rust
         .iter()
-        .map(|r| (r["rate_hz"].as_f64(), r["clients"].as_u64().unwrap(), r["queries"].as_u64().unwrap()))
+        .map(|r| {
+            let vlm = r["vlm"].as_bool().expect("vlm is a bool");
+            (r["rate_hz"].as_f64(), r["clients"].as_u64().unwrap(), r["queries"].as_u64().unwrap(), vlm)
+        })
         .collect();
-    assert_eq!(shapes, vec![(Some(10.0), 1, 8), (None, 1, 4), (Some(10.0), 2, 8)], "{report}");
+    assert_eq!(
+        shapes,
+        vec![(Some(10.0), 1, 8, false), (None, 1, 4, false), (Some(10.0), 2, 8, false), (Some(10.0), 1, 8, true)],
+        "{report}"
+    );
+    // With the VLM on, the daemon asked the local model server, and every request was well formed.
+    let pacing = rust[3]["pacing"].as_str().unwrap();
+    assert!(pacing.contains(" 0 rejected") && !pacing.contains(": 0 VLM requests"), "{pacing}");
+    assert_eq!(rust[3]["note"], Value::Null, "{}", rust[3]);
     for run in &rust {
         assert_eq!(run["config"], "pusht");
         assert!(run["note"].is_null(), "{run}");

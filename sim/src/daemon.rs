@@ -32,14 +32,16 @@ pub struct DaemonProcess {
     recording: PathBuf,
     /// How it was started (for the report).
     pub how: String,
+    /// Whether its VLM monitor is on (recordings then end with `vlm.json`).
+    vlm: bool,
 }
 
 impl DaemonProcess {
     /// Starts a daemon serving a fresh prefix for the pusher task with `batch` samples per
-    /// query, recording into `recording`. Uses the `sentineld` binary next to this executable (or `$SENTINELD`, or on
+    /// query, recording into `recording`, with the VLM monitor of `vlm_config` when given. Uses the `sentineld` binary next to this executable (or `$SENTINELD`, or on
     /// PATH); without one, runs the same daemon code in a child of this executable
     /// (`sentinel-sim daemon`).
-    pub fn start(batch: usize, recording: &Path) -> Result<DaemonProcess> {
+    pub fn start(batch: usize, recording: &Path, vlm_config: Option<&Path>) -> Result<DaemonProcess> {
         let dir = tempfile::Builder::new().prefix("sentinel-sim-").tempdir().context("creating a temp folder")?;
         let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) % 1_000_000_000;
         let prefix = format!("sentinel-sim/{}-{nanos}", std::process::id());
@@ -48,12 +50,17 @@ impl DaemonProcess {
         }
         std::fs::create_dir_all(recording).with_context(|| format!("creating {}", recording.display()))?;
         std::fs::write(dir.path().join("tasks").join(format!("{TASK}.toml")), task_toml(batch))?;
-        let config = format!(
+        let mut config = format!(
             "[service]\nprefix = \"{prefix}\"\ntick_ms = 50\n\n[tasks]\ndir = \"{}\"\ncalibration_dir = \"{}\"\nreload_poll_s = 0.5\n\n[recording]\ndir = \"{}\"\ntasks = [\"{TASK}\"]\n# Frames are published every step but not recorded: 150 kB a frame would make the\n# demo's episodes gigabytes.\nframes = false\n\n[log]\nfilter = \"warn\"\n",
             dir.path().join("tasks").display(),
             dir.path().join("cal").display(),
             recording.display()
         );
+        if let Some(vlm) = vlm_config {
+            let vlm = std::fs::canonicalize(vlm).with_context(|| format!("VLM config {}", vlm.display()))?;
+            // The recorder waits for the answer to a query still in flight at the episode's end.
+            config.push_str(&format!("\n[vlm]\nconfig = {:?}\nanswer_wait_s = 60.0\n", vlm.display().to_string()));
+        }
         let config_path = dir.path().join("sentineld.toml");
         std::fs::write(&config_path, config)?;
         let log = std::fs::File::create(dir.path().join("sentineld.log"))?;
@@ -82,7 +89,7 @@ impl DaemonProcess {
             });
         }
         let child = cmd.stdout(Stdio::null()).stderr(log).spawn().context("starting sentineld")?;
-        Ok(DaemonProcess { child, prefix, dir, recording: recording.to_path_buf(), how })
+        Ok(DaemonProcess { child, prefix, dir, recording: recording.to_path_buf(), how, vlm: vlm_config.is_some() })
     }
 
     /// The daemon's process id.
@@ -111,7 +118,8 @@ impl DaemonProcess {
         unsafe { libc::kill(self.child.id() as i32, libc::SIGHUP) };
     }
 
-    /// The finished recording of episode `id`, waiting up to `timeout` for the writer.
+    /// The finished recording of episode `id` (with its VLM answers when the monitor is on:
+    /// the recorder writes them after the episode), waiting up to `timeout` for the writer.
     pub fn recording_of(&self, id: u64, timeout: Duration) -> Result<PathBuf> {
         let suffix = format!("-{id:016x}");
         let deadline = Instant::now() + timeout;
@@ -119,7 +127,9 @@ impl DaemonProcess {
             if let Ok(entries) = std::fs::read_dir(self.recording_dir()) {
                 for e in entries.flatten() {
                     let name = e.file_name().to_string_lossy().into_owned();
-                    if name.ends_with(&suffix) && e.path().join(sentinel_core::episode::META_FILE).exists() {
+                    let done = e.path().join(sentinel_core::episode::META_FILE).exists()
+                        && (!self.vlm || e.path().join(sentinel_core::vlm::VLM_FILE).exists());
+                    if name.ends_with(&suffix) && done {
                         return Ok(e.path());
                     }
                 }

@@ -37,20 +37,22 @@ pub struct DemoConfig {
     pub out: PathBuf,
     /// Also write the JSON summary here.
     pub json: Option<PathBuf>,
+    /// The daemon's VLM monitor configuration (docs/vlm.md), if any.
+    pub vlm: Option<PathBuf>,
 }
 
 impl DemoConfig {
     /// The full run (M = 50, 50 test episodes per split) or the quick one.
     pub fn new(quick: bool, weights: PathBuf, out: PathBuf, json: Option<PathBuf>) -> Self {
         let (calibration, test) = if quick { (min_episodes(0.05).max(20), 10) } else { (50, 50) };
-        Self { calibration, test, batch: 64, delta: 0.05, weights, out, json }
+        Self { calibration, test, batch: 64, delta: 0.05, weights, out, json, vlm: None }
     }
 }
 
 /// Seeds of calibration starts (disjoint from training and test starts).
 const CALIBRATION_SEED: u64 = 1_000_000;
 /// Seeds of test starts (the same starts for every split).
-const TEST_SEED: u64 = 2_000_000;
+pub const TEST_SEED: u64 = 2_000_000;
 
 /// The demo's results.
 pub struct DemoOutcome {
@@ -75,12 +77,15 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let mut policy = DiffusionPolicy::load(&cfg.weights, 0)
         .with_context(|| format!("loading the policy weights {}", cfg.weights.display()))?;
     println!("policy: {} (DDPM-trained MLP, DDIM sampling, B = {} chunks per query)", cfg.weights.display(), cfg.batch);
-    println!(
-        "VLM: none configured for this demo's daemon, so only STAC and the baselines run (no vlm / sentinel rows)."
-    );
+    match &cfg.vlm {
+        Some(path) => println!("VLM: the daemon's monitor uses {} (vlm and sentinel rows below)", path.display()),
+        None => {
+            println!("VLM: none configured (--vlm FILE), so only STAC and the baselines run (no vlm / sentinel rows).")
+        }
+    }
 
     let default_running = sentinel_client::query_status("sentinel", Duration::from_millis(200)).is_ok();
-    let mut daemon = DaemonProcess::start(cfg.batch, &cfg.out.join(".recording"))?;
+    let mut daemon = DaemonProcess::start(cfg.batch, &cfg.out.join(".recording"), cfg.vlm.as_deref())?;
     let monitor = Monitor::connect(ConnectOptions {
         timeout: Duration::from_secs(15),
         ..ConnectOptions::with_prefix(&daemon.prefix)
@@ -267,11 +272,19 @@ fn summary(
     for det in evaluation::detectors() {
         detectors.insert(det.to_string(), metrics_json(&evaluation::metrics(scored, &det, cal)));
     }
+    if let Some((vlm, sentinel)) = evaluation::vlm_metrics(scored, cal) {
+        detectors.insert("vlm".into(), metrics_json(&vlm));
+        detectors.insert("sentinel".into(), metrics_json(&sentinel));
+    }
     for split in Split::ALL {
         let mut m = Map::new();
+        let eps = || scored.iter().filter(|e| e.split == split.name());
         for det in evaluation::detectors() {
-            let eps = scored.iter().filter(|e| e.split == split.name());
-            m.insert(det.to_string(), metrics_json(&evaluation::metrics(eps, &det, cal)));
+            m.insert(det.to_string(), metrics_json(&evaluation::metrics(eps(), &det, cal)));
+        }
+        if let Some((vlm, sentinel)) = evaluation::vlm_metrics(eps(), cal) {
+            m.insert("vlm".into(), metrics_json(&vlm));
+            m.insert("sentinel".into(), metrics_json(&sentinel));
         }
         per_split.insert(split.name().into(), Value::Object(m));
     }
@@ -283,10 +296,19 @@ fn summary(
         "per_split": per_split,
         "calibration": {"task": cal.task, "delta": cal.delta, "quantile": cal.quantile.to_string(),
                         "episodes": cal.episodes, "thresholds": thresholds},
-        "vlm": Value::Null,
+        "vlm": vlm_summary(scored),
         "live_vs_offline": {"alarms_agree": agreement.0, "episodes": agreement.1,
                             "max_terminal_mmd_difference": agreement.2},
     })
+}
+
+/// How many test episodes a VLM watched and how many queries it answered (`null`: no VLM).
+fn vlm_summary(scored: &[ScoredEpisode]) -> Value {
+    let watched: Vec<_> = scored.iter().filter_map(|e| e.vlm.as_ref()).collect();
+    if watched.is_empty() {
+        return Value::Null;
+    }
+    json!({"episodes": watched.len(), "queries": watched.iter().map(|r| r.queries.len()).sum::<usize>()})
 }
 
 /// Where the demo writes by default.

@@ -2,7 +2,10 @@
 
 use crate::env::{PusherEnv, SimError, State};
 use crate::expert::{Expert, Side};
-use crate::policy::{ACTION_DIM, CHUNK_LEN, HORIZON, OBS_HORIZON, OBS_LEN, STATE_DIM, normalise_state};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::policy::{ACTION_DIM, CHUNK_LEN, HORIZON, OBS_HORIZON, OBS_LEN, STATE_DIM, fill_normal, normalise_state};
 use crate::split::Split;
 
 /// Control steps before an episode times out (20 s at 10 Hz).
@@ -21,19 +24,35 @@ pub struct Demo {
     pub success: bool,
 }
 
-/// Runs the expert from the in-distribution start of `seed`.
+/// Runs the expert from `split`'s start of `seed`.
 pub fn expert_episode(env: &mut PusherEnv, split: Split, seed: u64) -> Demo {
+    noisy_expert_episode(env, split, seed, 0.0)
+}
+
+/// Runs the expert from `split`'s start of `seed`, executing its actions with Gaussian noise
+/// of `noise` m (per axis, per step; seeded by `seed`) but recording the actions it chose
+/// (DART, Laskey et al. 2017: the demonstrations also show how the expert recovers). With
+/// chunked labels the later actions of a chunk then answer noise the policy cannot foresee;
+/// at 2 cm this made the policy worse (docs/sim.md), so training uses none by default.
+pub fn noisy_expert_episode(env: &mut PusherEnv, split: Split, seed: u64, noise: f64) -> Demo {
     let (start, side) = split.start(seed);
     env.reset(&start);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xda27_0000);
     let mut expert = Expert::new(side, env.params().object_radius);
     let mut states = Vec::new();
     let mut actions = Vec::new();
+    let mut jitter = [0f32; 2];
     while env.steps() < TIME_LIMIT_STEPS && !env.success() {
         let s = env.state();
         let a = expert.act(&s);
         states.push(s);
         actions.push(a);
-        env.step(a);
+        if noise > 0.0 {
+            fill_normal(&mut rng, &mut jitter);
+            env.step([a[0] + noise * f64::from(jitter[0]), a[1] + noise * f64::from(jitter[1])]);
+        } else {
+            env.step(a);
+        }
     }
     Demo { states, actions, side, success: env.success() }
 }
@@ -85,17 +104,18 @@ impl Dataset {
     }
 }
 
-/// Successful expert demos from seeds `first..`, `count` of them.
-pub fn collect(first_seed: u64, count: usize) -> Result<Vec<Demo>, SimError> {
+/// Successful expert demos from seeds `first..`, `count` of them, executed with `noise` (see
+/// [`noisy_expert_episode`]); also returns how many starts were tried.
+pub fn collect(first_seed: u64, count: usize, noise: f64) -> Result<(Vec<Demo>, u64), SimError> {
     let mut env = PusherEnv::new(Split::InDistribution.params())?;
     let mut out = Vec::with_capacity(count);
     let mut seed = first_seed;
     while out.len() < count {
-        let demo = expert_episode(&mut env, Split::InDistribution, seed);
+        let demo = noisy_expert_episode(&mut env, Split::InDistribution, seed, noise);
         if demo.success {
             out.push(demo);
         }
         seed += 1;
     }
-    Ok(out)
+    Ok((out, seed - first_seed))
 }

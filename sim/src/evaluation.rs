@@ -10,6 +10,7 @@ use sentinel_core::episode::Episode;
 use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
 use sentinel_core::score::{Detector, EpisodeScorer, EpisodeScores, ScoreOptions};
 use sentinel_core::task::TaskStac;
+use sentinel_core::vlm::VlmRecord;
 
 use crate::daemon::TASK;
 
@@ -25,6 +26,8 @@ pub struct ScoredEpisode {
     pub query_s: f64,
     /// Offline scores.
     pub scores: EpisodeScores,
+    /// The daemon's recorded VLM answers (`vlm.json`), when a VLM monitor watched it.
+    pub vlm: Option<VlmRecord>,
 }
 
 /// The STAC settings of the pusher task (as given to the daemon).
@@ -41,12 +44,14 @@ pub fn score(dirs: &[(String, PathBuf)], stac: &TaskStac) -> Result<Vec<ScoredEp
         let ep = Episode::load(dir).with_context(|| format!("loading {}", dir.display()))?;
         let Some(success) = ep.meta.success else { bail!("{} has no success label", dir.display()) };
         let scores = scorer.score(&ep, &options).with_context(|| format!("scoring {}", dir.display()))?;
+        let vlm = VlmRecord::load(dir).with_context(|| format!("reading the VLM answers of {}", dir.display()))?;
         out.push(ScoredEpisode {
             path: dir.clone(),
             split: split.clone(),
             success,
             query_s: ep.meta.query_seconds(1) - ep.meta.query_seconds(0),
             scores,
+            vlm,
         });
     }
     Ok(out)
@@ -97,6 +102,26 @@ pub fn metrics<'a>(
         .map(|e| EpisodeOutcome { success: e.success, first_alarm_s: first_alarm_s(e, det, cal) })
         .collect();
     DetectionMetrics::from_outcomes(&outcomes)
+}
+
+/// The `vlm` row (the recorded VLM answers: alarm at the first query that counted as a
+/// failure, at the time it asked about) and the `sentinel` row (the task's STAC alarm,
+/// `stac_mmd`, OR the VLM, whichever is earlier), over the episodes a VLM watched; `None` when
+/// none was.
+pub fn vlm_metrics<'a>(
+    episodes: impl IntoIterator<Item = &'a ScoredEpisode>,
+    cal: &CalibrationFile,
+) -> Option<(DetectionMetrics, DetectionMetrics)> {
+    let stac: Detector = "stac_mmd".parse().expect("a fixed name");
+    let (mut vlm, mut sentinel) = (Vec::new(), Vec::new());
+    for e in episodes {
+        let Some(record) = &e.vlm else { continue };
+        let v = record.first_failure_s();
+        let both = [v, first_alarm_s(e, &stac, cal)].into_iter().flatten().reduce(f64::min);
+        vlm.push(EpisodeOutcome { success: e.success, first_alarm_s: v });
+        sentinel.push(EpisodeOutcome { success: e.success, first_alarm_s: both });
+    }
+    (!vlm.is_empty()).then(|| (DetectionMetrics::from_outcomes(&vlm), DetectionMetrics::from_outcomes(&sentinel)))
 }
 
 /// The detectors the demo reports, in order.

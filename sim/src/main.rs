@@ -2,6 +2,7 @@
 //!
 //! - `sentinel-sim demo [--quick] [--json FILE] [--out DIR]`: the end-to-end demo;
 //! - `sentinel-sim train --seed S`: trains the diffusion policy on expert demonstrations;
+//! - `sentinel-sim policy`: the trained policy's success rate per split (no daemon);
 //! - `sentinel-sim expert`: the scripted expert's success rate per split;
 //! - `sentinel-sim daemon --config FILE`: runs sentineld's code (used when no `sentineld`
 //!   binary is found).
@@ -14,7 +15,8 @@ use clap::{Parser, Subcommand};
 use sentinel_sim::demos::expert_episode;
 use sentinel_sim::env::PusherEnv;
 use sentinel_sim::expert::Side;
-use sentinel_sim::policy::DEFAULT_WEIGHTS;
+use sentinel_sim::policy::{CHUNK_LEN, DEFAULT_WEIGHTS, DiffusionPolicy};
+use sentinel_sim::rollout::unwatched_rollout;
 use sentinel_sim::split::Split;
 use sentinel_sim::{demo, train};
 
@@ -51,6 +53,10 @@ enum Command {
         /// Samples per query B.
         #[arg(long, default_value_t = 64)]
         batch: usize,
+        /// The daemon's VLM monitor configuration (docs/vlm.md): adds the vlm and combined
+        /// sentinel rows.
+        #[arg(long, value_name = "FILE")]
+        vlm: Option<PathBuf>,
     },
     /// Train the diffusion policy on expert demonstrations (deterministic for a seed).
     Train {
@@ -58,10 +64,14 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Successful demonstrations.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 500)]
         demos: usize,
+        /// Gaussian noise (m, per axis and step) on the expert's executed actions while
+        /// recording (the recorded actions are the expert's own; see docs/sim.md).
+        #[arg(long, default_value_t = 0.0)]
+        demo_noise: f64,
         /// Optimiser steps.
-        #[arg(long, default_value_t = 6000)]
+        #[arg(long, default_value_t = 30000)]
         steps: usize,
         /// Training pairs per step.
         #[arg(long, default_value_t = 256)]
@@ -75,6 +85,24 @@ enum Command {
         /// Where to write loss.csv and loss.png.
         #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/weights"))]
         report: PathBuf,
+    },
+    /// The trained policy's success rate per split, rolled out without a daemon or camera.
+    Policy {
+        /// Starts per split (the demo's test starts).
+        #[arg(long, default_value_t = 50)]
+        episodes: u64,
+        /// Policy weights (safetensors).
+        #[arg(long, value_name = "FILE", default_value = DEFAULT_WEIGHTS)]
+        weights: PathBuf,
+        /// Samples per query B.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Only this split (in_distribution, large_object, stuck_object).
+        #[arg(long)]
+        split: Option<String>,
+        /// DDIM steps per sample (a divisor of 100).
+        #[arg(long, default_value_t = sentinel_sim::policy::DDIM_STEPS)]
+        ddim_steps: usize,
     },
     /// The scripted expert's success rate per split.
     Expert {
@@ -102,17 +130,48 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Demo { quick, json, out, weights, calibration, test, batch } => {
+        Command::Demo { quick, json, out, weights, calibration, test, batch, vlm } => {
             let mut cfg = demo::DemoConfig::new(quick, weights, out, json);
             cfg.calibration = calibration.unwrap_or(cfg.calibration);
             cfg.test = test.unwrap_or(cfg.test);
             cfg.batch = batch;
+            cfg.vlm = vlm;
             demo::run(&cfg)?;
         }
-        Command::Train { seed, demos, steps, batch, lr, weights, report } => {
-            let cfg = train::TrainConfig { seed, demos, steps, batch, lr, weights, report_dir: report };
+        Command::Train { seed, demos, demo_noise, steps, batch, lr, weights, report } => {
+            let cfg = train::TrainConfig { seed, demos, demo_noise, steps, batch, lr, weights, report_dir: report };
             let loss = train::train(&cfg)?;
             println!("final loss {loss:.5}");
+        }
+        Command::Policy { episodes, weights, batch, split, ddim_steps } => {
+            if ddim_steps == 0 || !sentinel_sim::policy::TRAIN_STEPS.is_multiple_of(ddim_steps) {
+                anyhow::bail!("--ddim-steps {ddim_steps}: must divide 100");
+            }
+            let splits = match split {
+                None => Split::ALL.to_vec(),
+                Some(name) => {
+                    vec![Split::from_name(&name).with_context(|| format!("--split: unknown split {name:?}"))?]
+                }
+            };
+            let mut policy = DiffusionPolicy::load(&weights, 0)
+                .with_context(|| format!("loading the policy weights {}", weights.display()))?
+                .with_ddim_steps(ddim_steps);
+            let mut samples = vec![0f32; batch * CHUNK_LEN];
+            for split in splits {
+                let mut env = PusherEnv::new(split.params())?;
+                let (mut ok, mut distance) = (0, 0.0);
+                for i in 0..episodes {
+                    let seed = demo::TEST_SEED + i;
+                    let (success, d) = unwatched_rollout(&mut env, &mut policy, batch, &mut samples, split, seed)?;
+                    ok += usize::from(success);
+                    distance += d;
+                }
+                println!(
+                    "{:<16} policy success {ok}/{episodes}, mean final goal distance {:.3} m",
+                    split.name(),
+                    distance / episodes.max(1) as f64
+                );
+            }
         }
         Command::Expert { episodes } => {
             for split in Split::ALL {

@@ -31,8 +31,8 @@ pub const CHUNK_LEN: usize = HORIZON * ACTION_DIM;
 pub const OBS_LEN: usize = OBS_HORIZON * STATE_DIM;
 /// DDPM training steps T.
 pub const TRAIN_STEPS: usize = 100;
-/// DDIM steps at inference.
-pub const DDIM_STEPS: usize = 10;
+/// DDIM steps at inference (by default; a divisor of `TRAIN_STEPS`).
+pub const DDIM_STEPS: usize = 50;
 /// Width of the sinusoidal time embedding.
 const TIME_EMB: usize = 64;
 /// Hidden width of the MLP.
@@ -216,6 +216,7 @@ pub fn fill_normal(rng: &mut ChaCha8Rng, out: &mut [f32]) {
 pub struct DiffusionPolicy {
     net: NoiseNet,
     schedule: Schedule,
+    ddim_steps: usize,
     device: Device,
     rng: ChaCha8Rng,
     noise: Vec<f32>,
@@ -240,12 +241,20 @@ impl DiffusionPolicy {
         Self {
             net,
             schedule: Schedule::squared_cosine(),
+            ddim_steps: DDIM_STEPS,
             device: Device::Cpu,
             rng: ChaCha8Rng::seed_from_u64(seed),
             noise: Vec::new(),
             obs: Vec::new(),
             temb: Vec::new(),
         }
+    }
+
+    /// Samples with `steps` DDIM steps (a divisor of `TRAIN_STEPS`: 100 is full DDPM-length).
+    pub fn with_ddim_steps(mut self, steps: usize) -> Self {
+        assert!(steps > 0 && TRAIN_STEPS.is_multiple_of(steps), "DDIM steps must divide {TRAIN_STEPS}");
+        self.ddim_steps = steps;
+        self
     }
 
     /// Re-seeds the sampling noise (e.g. per episode).
@@ -270,9 +279,11 @@ impl DiffusionPolicy {
         self.noise.resize(batch * CHUNK_LEN, 0.0);
         fill_normal(&mut self.rng, &mut self.noise);
         let mut x = Tensor::from_slice(&self.noise, (batch, CHUNK_LEN), &self.device)?;
-        let ratio = TRAIN_STEPS / DDIM_STEPS;
-        for i in (0..DDIM_STEPS).rev() {
-            let t = i * ratio;
+        // "Trailing" DDIM steps (T-1, T-1-r, ..., r-1): the first step starts where the
+        // training noise is pure (alpha_bar ~ 0), the last lands on the clean chunk.
+        let ratio = TRAIN_STEPS / self.ddim_steps;
+        for i in (0..self.ddim_steps).rev() {
+            let t = (i + 1) * ratio - 1;
             let ab = self.schedule.alpha_bar[t];
             let ab_prev = if i == 0 { 1.0 } else { self.schedule.alpha_bar[t - ratio] };
             time_embedding(&[t], &mut self.temb);

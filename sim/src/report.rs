@@ -41,8 +41,11 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
         Split::ALL.iter().map(|s| (s.name().to_string(), &json["per_split"][s.name()])).collect();
     groups.push(("combined".into(), &json["detectors"]));
     for (name, dets) in groups {
-        for det in evaluation::detectors() {
-            let d = det.to_string();
+        let rows = evaluation::detectors()
+            .into_iter()
+            .map(|d| d.to_string())
+            .chain(["vlm", "sentinel"].into_iter().filter(|d| dets.get(d).is_some()).map(String::from));
+        for d in rows {
             let m = &dets[&d];
             let thr = cal.threshold(&d).map_or("-".into(), |t| format!("{t:.4}"));
             let mark = if d == "stac_mmd" { " *" } else { "" };
@@ -126,8 +129,8 @@ fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plotting: {e:?}")
 }
 
-/// Keeps the first in-distribution success and the first caught failure (alarm raised) as
-/// frame strips.
+/// Keeps the first in-distribution success and the first caught failure under a shift (alarm
+/// raised) as frame strips.
 #[derive(Default)]
 pub struct StripPicker {
     success: bool,
@@ -142,7 +145,7 @@ impl StripPicker {
     pub fn offer(&mut self, out: &Path, r: &RolloutResult, frames: &[u8]) -> Result<()> {
         let (want, name) = if r.success && r.split == Split::InDistribution && !self.success {
             (&mut self.success, "frames-success.png")
-        } else if !r.success && r.first_alarm.is_some() && !self.failure {
+        } else if !r.success && r.first_alarm.is_some() && r.split != Split::InDistribution && !self.failure {
             (&mut self.failure, "frames-caught-failure.png")
         } else {
             return Ok(());
@@ -171,7 +174,7 @@ impl StripPicker {
             println!("note: no in-distribution success, so no success frame strip");
         }
         if !self.failure {
-            println!("note: no failure was caught, so no caught-failure frame strip");
+            println!("note: no failure under a shift was caught, so no caught-failure frame strip");
         }
     }
 }

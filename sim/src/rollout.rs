@@ -65,9 +65,7 @@ impl Rollout {
         split: Split,
         seed: u64,
     ) -> Result<RolloutResult> {
-        let (start, _) = split.start(seed);
-        env.reset(&start);
-        policy.reseed(seed ^ 0xd1ff_u64.rotate_left(40));
+        start_rollout(env, policy, split, seed);
         let spec = EpisodeSpec {
             task: TASK.into(),
             description: DESCRIPTION.into(),
@@ -81,38 +79,18 @@ impl Rollout {
         };
         let mut episode = monitor.begin(spec).context("beginning an episode")?;
         self.frames.clear();
-        self.publish_frame(&episode, env, renderer)?;
-        let mut history: [State; OBS_HORIZON] = [env.state(); OBS_HORIZON];
-        let mut live_scores = Vec::new();
-        let mut first_alarm = None;
-        let mut queries = 0;
-        while env.steps() < TIME_LIMIT_STEPS && !env.success() {
-            policy.sample(&history, self.batch, &mut self.samples)?;
-            // The policy executes one of its samples: the medoid over the executed steps.
-            let chosen = medoid(&self.samples, self.batch);
-            let exec = chosen * CHUNK_LEN..(chosen + 1) * CHUNK_LEN;
-            let mut buffer = episode.loan(true)?;
-            buffer.batch_mut().copy_from_slice(&self.samples);
-            buffer.executed_mut().expect("loaned with the executed chunk").copy_from_slice(&self.samples[exec.clone()]);
-            let verdict = episode.check(buffer).with_context(|| format!("check of query {queries}"))?;
-            let mut s = [0.0; 5];
-            s.copy_from_slice(&verdict.scores[..5]);
-            live_scores.push(s);
-            if verdict.alarm() && first_alarm.is_none() {
-                first_alarm = Some(queries);
-            }
-            queries += 1;
-            for j in 0..EXEC_HORIZON {
-                if env.steps() >= TIME_LIMIT_STEPS || env.success() {
-                    break;
-                }
-                let a = &self.samples[exec.start + j * ACTION_DIM..exec.start + (j + 1) * ACTION_DIM];
-                env.step([f64::from(a[0]), f64::from(a[1])]);
-                history.rotate_left(1);
-                history[OBS_HORIZON - 1] = env.state();
-                self.publish_frame(&episode, env, renderer)?;
-            }
-        }
+        let frames = self.keep_frames.then_some(&mut self.frames);
+        publish_frame(&episode, env, renderer, &mut self.frame, frames)?;
+        let mut watch = DaemonWatch {
+            episode: &mut episode,
+            renderer,
+            frame: &mut self.frame,
+            frames: self.keep_frames.then_some(&mut self.frames),
+            live_scores: Vec::new(),
+            first_alarm: None,
+        };
+        let queries = drive_policy(env, policy, self.batch, &mut self.samples, &mut watch)?;
+        let (live_scores, first_alarm) = (watch.live_scores, watch.first_alarm);
         let success = env.success();
         let uncalibrated = episode.uncalibrated();
         let episode_id = episode.id();
@@ -129,39 +107,130 @@ impl Rollout {
             uncalibrated,
         })
     }
+}
 
-    fn publish_frame(
-        &mut self,
-        episode: &sentinel_client::Episode,
-        env: &mut PusherEnv,
-        renderer: &mut FrameRenderer,
-    ) -> Result<()> {
-        env.render(renderer, &mut self.frame)?;
-        episode.frame(env.steps() as u64, FRAME_SIZE, FRAME_SIZE, 3, &self.frame)?;
-        if self.keep_frames {
-            self.frames.extend_from_slice(&self.frame);
-        }
+/// Puts the environment at `split`'s start `seed` and seeds the policy's sampling noise from
+/// it, so a rollout is reproducible with or without a daemon watching.
+pub fn start_rollout(env: &mut PusherEnv, policy: &mut DiffusionPolicy, split: Split, seed: u64) {
+    let (start, _) = split.start(seed);
+    env.reset(&start);
+    policy.reseed(seed ^ 0xd1ff_u64.rotate_left(40));
+}
+
+/// Runs the policy from `split`'s start `seed` with nobody watching (no daemon, no camera):
+/// whether it succeeded, and the object's final distance from the goal (m).
+pub fn unwatched_rollout(
+    env: &mut PusherEnv,
+    policy: &mut DiffusionPolicy,
+    batch: usize,
+    samples: &mut [f32],
+    split: Split,
+    seed: u64,
+) -> Result<(bool, f64)> {
+    start_rollout(env, policy, split, seed);
+    drive_policy(env, policy, batch, samples, &mut Unwatched)?;
+    Ok((env.success(), env.goal_distance()))
+}
+
+/// Renders the camera and hands the frame to the daemon (and to `keep`, when given).
+fn publish_frame(
+    episode: &sentinel_client::Episode,
+    env: &mut PusherEnv,
+    renderer: &mut FrameRenderer,
+    frame: &mut [u8],
+    keep: Option<&mut Vec<u8>>,
+) -> Result<()> {
+    env.render(renderer, frame)?;
+    episode.frame(env.steps() as u64, FRAME_SIZE, FRAME_SIZE, 3, frame)?;
+    if let Some(keep) = keep {
+        keep.extend_from_slice(frame);
+    }
+    Ok(())
+}
+
+/// Who sees a rollout as it runs.
+pub trait RolloutObserver {
+    /// A query: all `samples` of the batch and the chunk the policy will execute.
+    fn query(&mut self, samples: &[f32], executed: &[f32]) -> Result<()>;
+    /// A control step was just taken.
+    fn step(&mut self, env: &mut PusherEnv) -> Result<()>;
+}
+
+/// Nobody: the policy alone (e.g. to measure its success rate).
+pub struct Unwatched;
+
+impl RolloutObserver for Unwatched {
+    fn query(&mut self, _: &[f32], _: &[f32]) -> Result<()> {
+        Ok(())
+    }
+    fn step(&mut self, _: &mut PusherEnv) -> Result<()> {
         Ok(())
     }
 }
 
-/// The sample whose first `EXEC_HORIZON` steps have the smallest summed distance to every
-/// other sample's: a sample from the batch's dominant mode, never an average of modes.
-pub fn medoid(samples: &[f32], batch: usize) -> usize {
-    let n = EXEC_HORIZON * ACTION_DIM;
-    let row = |i: usize| &samples[i * CHUNK_LEN..i * CHUNK_LEN + n];
-    let mut best = (f32::INFINITY, 0);
-    for i in 0..batch {
-        let mut total = 0.0;
-        for j in 0..batch {
-            let d2: f32 = row(i).iter().zip(row(j)).map(|(a, b)| (a - b) * (a - b)).sum();
-            total += d2.sqrt();
+/// `sentineld`: every query is checked, every step's frame handed over.
+struct DaemonWatch<'a> {
+    episode: &'a mut sentinel_client::Episode,
+    renderer: &'a mut FrameRenderer,
+    frame: &'a mut [u8],
+    frames: Option<&'a mut Vec<u8>>,
+    live_scores: Vec<[f64; 5]>,
+    first_alarm: Option<usize>,
+}
+
+impl RolloutObserver for DaemonWatch<'_> {
+    fn query(&mut self, samples: &[f32], executed: &[f32]) -> Result<()> {
+        let query = self.live_scores.len();
+        let mut buffer = self.episode.loan(true)?;
+        buffer.batch_mut().copy_from_slice(samples);
+        buffer.executed_mut().expect("loaned with the executed chunk").copy_from_slice(executed);
+        let verdict = self.episode.check(buffer).with_context(|| format!("check of query {query}"))?;
+        let mut s = [0.0; 5];
+        s.copy_from_slice(&verdict.scores[..5]);
+        self.live_scores.push(s);
+        if verdict.alarm() && self.first_alarm.is_none() {
+            self.first_alarm = Some(query);
         }
-        if total < best.0 {
-            best = (total, i);
+        Ok(())
+    }
+
+    fn step(&mut self, env: &mut PusherEnv) -> Result<()> {
+        publish_frame(self.episode, env, self.renderer, self.frame, self.frames.as_deref_mut())
+    }
+}
+
+/// Runs the policy from the environment's current state until success or the time limit:
+/// at each query it samples `batch` chunks into `samples`, shows them and the chunk it will
+/// execute to `observer`, then executes that chunk's first `EXEC_HORIZON` steps,
+/// showing each to `observer`. Returns the number of queries.
+pub fn drive_policy(
+    env: &mut PusherEnv,
+    policy: &mut DiffusionPolicy,
+    batch: usize,
+    samples: &mut [f32],
+    observer: &mut impl RolloutObserver,
+) -> Result<usize> {
+    let mut history: [State; OBS_HORIZON] = [env.state(); OBS_HORIZON];
+    let mut queries = 0;
+    while env.steps() < TIME_LIMIT_STEPS && !env.success() {
+        policy.sample(&history, batch, samples)?;
+        // The samples are independent draws, so the first is a random one, as Diffusion Policy
+        // executes. (Executing the batch's medoid instead, the most central sample, made the
+        // policy timid: 0 of 12 successes against 9 of 12 for a random sample.)
+        let exec = &samples[..CHUNK_LEN];
+        observer.query(samples, exec)?;
+        queries += 1;
+        for a in exec.chunks_exact(ACTION_DIM).take(EXEC_HORIZON) {
+            if env.steps() >= TIME_LIMIT_STEPS || env.success() {
+                break;
+            }
+            env.step([f64::from(a[0]), f64::from(a[1])]);
+            history.rotate_left(1);
+            history[OBS_HORIZON - 1] = env.state();
+            observer.step(env)?;
         }
     }
-    best.1
+    Ok(queries)
 }
 
 /// Index of the combined alarm slot check (re-exported for the report).

@@ -24,6 +24,8 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Successful expert demonstrations to fit.
     pub demos: usize,
+    /// Noise (m, per axis and step) on the expert's executed actions while recording.
+    pub demo_noise: f64,
     /// Optimiser steps.
     pub steps: usize,
     /// Pairs per step.
@@ -43,12 +45,13 @@ pub const DEMO_SEED_BASE: u64 = 0;
 /// Trains and writes the EMA weights, `loss.csv` and `loss.png`; returns the final smoothed loss.
 pub fn train(cfg: &TrainConfig) -> Result<f64> {
     let t0 = Instant::now();
-    let demos = demos::collect(DEMO_SEED_BASE + cfg.seed * 10_000, cfg.demos)?;
+    let (demos, tried) = demos::collect(DEMO_SEED_BASE + cfg.seed * 10_000, cfg.demos, cfg.demo_noise)?;
     let left = demos.iter().filter(|d| d.side == Side::Left).count();
     let data = Dataset::from_demos(&demos);
     eprintln!(
-        "{} demos ({} left, {} right), {} training pairs, collected in {:.1}s",
+        "{} demos of {tried} tries with noise {} m ({} left, {} right), {} training pairs, collected in {:.1}s",
         demos.len(),
+        cfg.demo_noise,
         left,
         demos.len() - left,
         data.len(),

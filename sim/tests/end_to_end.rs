@@ -1,27 +1,49 @@
-//! A short end-to-end run: `sentinel-sim demo` with a real `sentineld` (a private prefix),
-//! a few policy rollouts, calibration, evaluation, the table and the JSON.
+//! A short end-to-end run: `sentinel-sim demo` with a real `sentineld` (a private prefix) and
+//! its VLM monitor asking a local OpenAI-compatible server (the one allowed double: a paid
+//! cloud API), a few policy rollouts, calibration, evaluation, the table and the JSON.
 
 use std::process::Command;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use sentinel_vlm::local_provider::{ANSWER_FAILURE, LocalVlmProvider};
 
 #[test]
 fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     let out = tempfile::tempdir().unwrap();
     let json_path = out.path().join("summary.json");
+    // The model calls every episode still running at 5 s a failure.
+    let provider = LocalVlmProvider::start(Duration::from_millis(50), ANSWER_FAILURE).unwrap();
+    let vlm_config = out.path().join("vlm.toml");
+    let config = format!("{}[task]\nschedule = {{ fractions = [0.25] }}\nmax_frames = 8\n", provider.provider_toml());
+    std::fs::write(&vlm_config, config).unwrap();
     let output = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"))
         .args(["demo", "--calibration", "2", "--test", "1", "--batch", "16", "--out"])
         .arg(out.path())
         .arg("--json")
         .arg(&json_path)
+        .arg("--vlm")
+        .arg(&vlm_config)
         .output()
         .expect("sentinel-sim runs");
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "demo failed:\n{stdout}\n{stderr}");
     assert!(stdout.contains("sentineld: started"), "{stdout}");
-    assert!(stdout.contains("VLM: none configured"), "{stdout}");
-    for row in ["stac_mmd *", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance", "combined"] {
+    assert!(stdout.contains("VLM: the daemon's monitor uses"), "{stdout}");
+    for row in [
+        "stac_mmd *",
+        "stac_kl_forward",
+        "stac_kl_reverse",
+        "temporal_min",
+        "output_variance",
+        "vlm",
+        "sentinel",
+        "combined",
+    ] {
         assert!(stdout.contains(row), "table lacks {row}:\n{stdout}");
     }
+    assert_eq!(provider.counters.rejected.load(Ordering::Relaxed), 0, "every VLM request was well formed");
 
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
     for split in ["in_distribution", "large_object", "stuck_object"] {
@@ -29,7 +51,8 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
         let rate = json["splits"][split]["success_rate"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&rate));
     }
-    for det in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance"] {
+    for det in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance", "vlm", "sentinel"]
+    {
         let d = &json["detectors"][det];
         for key in ["tpr", "tnr", "accuracy", "balanced_accuracy", "detection_time_s"] {
             assert!(d.get(key).is_some(), "{det} lacks {key}: {json}");
@@ -51,4 +74,11 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     assert!(episode.executed.is_some(), "executed chunks are recorded");
     assert!(out.path().join("calibration.toml").exists());
     assert!(out.path().join("plots/stac_mmd.png").exists());
+    // The stuck object never reaches the goal: its episode ran past 5 s, the model was asked,
+    // its answer is recorded and the vlm row counts it as caught.
+    let answered = provider.counters.answered.load(Ordering::Relaxed);
+    assert!(answered >= 1, "the VLM was asked at least about the stuck-object episode");
+    assert_eq!(provider.counters.received.load(Ordering::Relaxed), answered);
+    assert_eq!(json["vlm"]["episodes"], 3, "{json}");
+    assert_eq!(json["per_split"]["stuck_object"]["vlm"]["tp"], 1, "{json}");
 }

@@ -42,6 +42,8 @@ pub mod config;
 pub mod ensemble;
 pub mod error;
 pub mod frames;
+#[cfg(feature = "local-provider")]
+pub mod local_provider;
 mod monitor;
 pub mod offline;
 pub mod providers;
