@@ -239,7 +239,7 @@ fn live_offline_agreement(
     for (r, s) in live.iter().zip(scored) {
         let offline_q =
             s.scores.first_alarm(&det, |v| cal.quantile.alarm(v, cal.threshold("stac_mmd").unwrap_or(f64::INFINITY)));
-        if offline_q == r.first_alarm {
+        if offline_q == r.first_stac_alarm {
             agree += 1;
         }
         let live_terminal = r.live_scores.last().map_or(0.0, |v| v[0]);

@@ -34,6 +34,9 @@ pub struct RolloutResult {
     pub live_scores: Vec<[f64; 5]>,
     /// The first query at which the daemon raised the (combined) alarm.
     pub first_alarm: Option<usize>,
+    /// The first query at which the task's STAC alarm detectors alarmed (the daemon's
+    /// combined alarm may also come from its VLM monitor).
+    pub first_stac_alarm: Option<usize>,
     /// Whether the daemon had no calibration for the task.
     pub uncalibrated: bool,
 }
@@ -88,9 +91,11 @@ impl Rollout {
             frames: self.keep_frames.then_some(&mut self.frames),
             live_scores: Vec::new(),
             first_alarm: None,
+            first_stac_alarm: None,
         };
         let queries = drive_policy(env, policy, self.batch, &mut self.samples, &mut watch)?;
-        let (live_scores, first_alarm) = (watch.live_scores, watch.first_alarm);
+        let (live_scores, first_alarm, first_stac_alarm) =
+            (watch.live_scores, watch.first_alarm, watch.first_stac_alarm);
         let success = env.success();
         let uncalibrated = episode.uncalibrated();
         let episode_id = episode.id();
@@ -104,6 +109,7 @@ impl Rollout {
             queries,
             live_scores,
             first_alarm,
+            first_stac_alarm,
             uncalibrated,
         })
     }
@@ -176,6 +182,7 @@ struct DaemonWatch<'a> {
     frames: Option<&'a mut Vec<u8>>,
     live_scores: Vec<[f64; 5]>,
     first_alarm: Option<usize>,
+    first_stac_alarm: Option<usize>,
 }
 
 impl RolloutObserver for DaemonWatch<'_> {
@@ -190,6 +197,9 @@ impl RolloutObserver for DaemonWatch<'_> {
         self.live_scores.push(s);
         if verdict.alarm() && self.first_alarm.is_none() {
             self.first_alarm = Some(query);
+        }
+        if verdict.alarm_mask & verdict.alarm_detectors != 0 && self.first_stac_alarm.is_none() {
+            self.first_stac_alarm = Some(query);
         }
         Ok(())
     }
