@@ -15,6 +15,12 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets -- -D warnings
+echo "== systemd unit sandbox (systemd-analyze security: exposure at most 4.0)"
+if command -v systemd-analyze >/dev/null; then
+    systemd-analyze security --offline=true --threshold=40 config/sentineld.service | tail -n 1
+else
+    echo "skipped: systemd-analyze is missing (Debian: apt-get install systemd)"
+fi
 echo "== cargo test"
 cargo build --bins
 cargo test

@@ -277,6 +277,7 @@ fn verdict_dict<'py>(py: Python<'py>, v: &Verdict) -> PyResult<Bound<'py, PyDict
     d.set_item("query_index", v.query_index)?;
     d.set_item("alarm", v.alarm())?;
     d.set_item("uncalibrated", v.uncalibrated())?;
+    d.set_item("recording_failed", v.recording_failed())?;
     d.set_item("compute_us", v.compute_us)?;
     d.set_item("mmd_gamma", v.mmd_gamma)?;
     d.set_item("kde_bandwidth", v.kde_bandwidth)?;

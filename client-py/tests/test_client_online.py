@@ -3,6 +3,8 @@ reference of the formulas, zero-copy loans and their invalidation, copies of oth
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -70,7 +72,7 @@ def test_full_episode_verdicts_equal_numpy_and_the_recording_rescored(daemon):
         np.testing.assert_allclose(offline.scores[name], [v.scores[name] for v in verdicts], rtol=1e-9, atol=1e-12)
 
 
-CALIBRATION = """format = "sentinel.calibration.v1"
+CALIBRATION = """format = "sentinel.calibration.v2"
 task = "caltask"
 delta = 0.05
 quantile = "conformal"
@@ -84,13 +86,19 @@ stac_mmd = {threshold}
 """
 
 
+def sealed(body):
+    """A calibration file: `body` and the `[end]` table with its CRC-32 (docs/offline-tools.md)."""
+    body = body + "\n"
+    return body + f'[end]\ncrc32 = "{zlib.crc32(body.encode()):08x}"\n'
+
+
 def test_calibrated_task_raises_the_alarm_when_the_score_crosses_the_threshold(make_daemon):
     q = 5
     batches = drifting_batches(2, q, B, H, A)
     want, _, _ = expected_values(batches, None, K, list(range(A)))
     eta = reference.cumulative(want["stac_mmd"])
     threshold = float((eta[2] + eta[3]) / 2)  # crossed at query 3
-    d = make_daemon("cal", {"caltask": CALIBRATION.format(threshold=threshold)})
+    d = make_daemon("cal", {"caltask": sealed(CALIBRATION.format(threshold=threshold))})
     with d.connect() as mon, mon.episode("caltask", h=H, k=K, batch=B, action_dim=A) as ep:
         assert not ep.uncalibrated
         verdicts = [ep.check(batches[i]) for i in range(q)]

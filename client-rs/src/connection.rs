@@ -30,6 +30,16 @@ const WAIT_SLICE: Duration = Duration::from_millis(20);
 /// How often a long wait checks that the daemon's node is still alive.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 
+/// How a bounded wait for an answer ended.
+pub(crate) enum Waited<T> {
+    /// The answer.
+    Answer(T),
+    /// The server let go of the request without answering.
+    Dropped,
+    /// Nothing yet when the wait's end came.
+    NotYet,
+}
+
 /// Settings of a connection.
 #[derive(Debug, Clone)]
 pub struct ConnectOptions {
@@ -87,6 +97,38 @@ pub(crate) struct Connection {
     pub(crate) limits: DaemonLimits,
 }
 
+/// The environment variable naming the runtime directory of a sentineld with a private
+/// iceoryx2 domain (its `service.runtime_dir`, e.g. `/run/sentinel`).
+pub(crate) const RUNTIME_DIR_ENV: &str = "SENTINEL_RUNTIME_DIR";
+
+/// Whether `$SENTINEL_RUNTIME_DIR` names a daemon's private domain.
+fn private_domain() -> bool {
+    std::env::var_os(RUNTIME_DIR_ENV).is_some_and(|v| !v.is_empty())
+}
+
+/// The iceoryx2 configuration of the daemon's domain: with `$SENTINEL_RUNTIME_DIR`, the
+/// `iceoryx2.toml` the daemon wrote there; without, iceoryx2's own (its config files, else its
+/// defaults).
+pub(crate) fn iceoryx2_config() -> Result<Config, ClientError> {
+    let Some(dir) = std::env::var_os(RUNTIME_DIR_ENV).filter(|v| !v.is_empty()) else {
+        return Ok(Config::global_config().clone());
+    };
+    let file = std::path::Path::new(&dir).join("iceoryx2.toml");
+    let unavailable = |why: String| {
+        ClientError::Unavailable(format!(
+            "{RUNTIME_DIR_ENV}={}: {why} (is sentineld running with service.runtime_dir set to it, and does \
+             this process run as the daemon's user?)",
+            std::path::Path::new(&dir).display()
+        ))
+    };
+    if let Err(e) = std::fs::File::open(&file) {
+        return Err(unavailable(format!("cannot read {}: {e}", file.display())));
+    }
+    let path = FilePath::new(file.as_os_str().as_encoded_bytes())
+        .map_err(|e| unavailable(format!("{} is not an iceoryx2 file path: {e:?}", file.display())))?;
+    Config::from_file(&path).map_err(|e| unavailable(format!("cannot load {}: {e:?}", file.display())))
+}
+
 fn service_name(name: &str) -> Result<ServiceName, ClientError> {
     ServiceName::new(name).map_err(|e| ClientError::InvalidInput(format!("service name {name:?}: {e:?}")))
 }
@@ -96,11 +138,27 @@ impl Connection {
     pub(crate) fn open(options: ConnectOptions) -> Result<Connection, ClientError> {
         let names = ServiceNames::new(&options.prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
         let deadline = Instant::now() + options.timeout;
-        let node = NodeBuilder::new()
-            .name(&NodeName::new("sentinel-client").map_err(ClientError::ipc("node name"))?)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Ipc>()
-            .map_err(ClientError::ipc("node creation"))?;
+        let node_name = NodeName::new("sentinel-client").map_err(ClientError::ipc("node name"))?;
+        let node = loop {
+            let created = iceoryx2_config().and_then(|config| {
+                NodeBuilder::new()
+                    .name(&node_name)
+                    .config(&config)
+                    .signal_handling_mode(SignalHandlingMode::Disabled)
+                    .create::<Ipc>()
+                    .map_err(ClientError::ipc("node creation"))
+            });
+            match created {
+                Ok(node) => break node,
+                // A private domain whose daemon has not written its file yet, or is leaving the
+                // domain the file names (a starting daemon moves to a fresh iceoryx2 prefix when
+                // its old one is unusable): read the file again until the timeout.
+                Err(_) if private_domain() && Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(50))
+                }
+                Err(e) => return Err(e),
+            }
+        };
 
         let control_service = loop {
             let opened = node
@@ -271,33 +329,65 @@ impl Connection {
         receive: impl Fn() -> Result<Option<T>, ClientError>,
         connected: impl Fn() -> bool,
     ) -> Result<T, ClientError> {
-        let start = Instant::now();
-        let deadline = start + self.options.timeout;
-        let mut next_liveness = start + LIVENESS_PERIOD;
+        match self.wait_until(Instant::now() + self.options.timeout, receive, connected)? {
+            Waited::Answer(response) => Ok(response),
+            Waited::Dropped => Err(ClientError::Unavailable(format!("sentineld dropped the {what} without answering"))),
+            Waited::NotYet => {
+                Err(ClientError::Unavailable(format!("no answer to the {what} within {:?}", self.options.timeout)))
+            }
+        }
+    }
+
+    /// As [`Connection::wait`] for a check and, if it was sent again, its resend (the first
+    /// answer of either), but only until `until`, saying how it ended instead of failing.
+    /// Errors only when the daemon is found dead or gone, or iceoryx2 fails.
+    pub(crate) fn wait_check_until(
+        &self,
+        pending: &PendingResponse<Ipc, [f32], CheckHeader, Verdict, ()>,
+        resent: Option<&PendingResponse<Ipc, [f32], CheckHeader, Verdict, ()>>,
+        until: Instant,
+    ) -> Result<Waited<Verdict>, ClientError> {
+        let receive = || -> Result<Option<Verdict>, ClientError> {
+            for p in std::iter::once(pending).chain(resent) {
+                if let Some(r) = p.receive().map_err(ClientError::ipc("receiving a response"))? {
+                    return Ok(Some(*r.payload()));
+                }
+            }
+            Ok(None)
+        };
+        self.wait_until(until, receive, || pending.is_connected() || resent.is_some_and(|p| p.is_connected()))
+    }
+
+    /// Polls `receive` until it gives the answer, `until` passes, or the server lets go of
+    /// the request (`connected` false); checks the daemon's life every [`LIVENESS_PERIOD`].
+    fn wait_until<T>(
+        &self,
+        until: Instant,
+        receive: impl Fn() -> Result<Option<T>, ClientError>,
+        connected: impl Fn() -> bool,
+    ) -> Result<Waited<T>, ClientError> {
+        let mut next_liveness = Instant::now() + LIVENESS_PERIOD;
         loop {
             if let Some(response) = receive()? {
-                return Ok(response);
+                return Ok(Waited::Answer(response));
             }
             if !connected() {
                 // The server let go of the request: either the answer is in (read it once more)
-                // or the daemon dropped it (it died or restarted).
+                // or the daemon dropped it (it died, restarted, or could not answer).
                 if let Some(response) = receive()? {
-                    return Ok(response);
+                    return Ok(Waited::Answer(response));
                 }
-                return Err(ClientError::Unavailable(format!("sentineld dropped the {what} without answering")));
+                return Ok(Waited::Dropped);
             }
             let now = Instant::now();
-            if now >= deadline {
-                return Err(ClientError::Unavailable(format!(
-                    "no answer to the {what} within {:?}",
-                    self.options.timeout
-                )));
+            if now >= until {
+                return Ok(Waited::NotYet);
             }
             if now >= next_liveness {
                 self.ensure_daemon_alive()?;
                 next_liveness = now + LIVENESS_PERIOD;
             }
-            let slice = (deadline - now).min(WAIT_SLICE);
+            let slice = (until - now).min(WAIT_SLICE);
             self.wake.timed_wait(|_| {}, slice).map_err(ClientError::ipc("waiting for a wake-up"))?;
         }
     }

@@ -1,8 +1,9 @@
 //! Episodes: begin, per-query checks written straight into shared memory, frames, end.
 
 use std::sync::Arc;
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::request_mut::RequestMut;
 use sentinel_core::wire::{
     CheckHeader, CheckLayout, DESCRIPTION_LEN, FrameHeader, PROTOCOL_VERSION, SCALAR_NAMES_LEN, TASK_NAME_LEN, Verdict,
@@ -12,7 +13,19 @@ use sentinel_core::wire::{
 use sentinel_core::vlm::VlmRecord;
 
 use crate::ClientError;
-use crate::connection::{Connection, Ipc};
+use crate::connection::{Connection, Ipc, Waited};
+
+/// A check in flight.
+type PendingCheck = PendingResponse<Ipc, [f32], CheckHeader, Verdict, ()>;
+
+/// Most times one check is sent again within its timeout (see [`Episode::check`]).
+const MAX_RESENDS: usize = 2;
+
+/// A task or scalar name as the daemon accepts it: `[A-Za-z0-9_.-]+`, not starting with `.`.
+fn plain_name(name: &str) -> bool {
+    let plain = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+    !name.is_empty() && !name.starts_with('.') && name.chars().all(plain)
+}
 
 /// What an episode is: the task and the shape of every query's batch.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,8 +75,26 @@ impl EpisodeSpec {
             return bad(format!("description is {} bytes, at most {DESCRIPTION_LEN}", self.description.len()));
         }
         let names = self.scalars.join(",");
-        if names.len() > SCALAR_NAMES_LEN || self.scalars.iter().any(|s| s.is_empty() || s.contains(',')) {
-            return bad(format!("scalar names must be non-empty, without commas, {SCALAR_NAMES_LEN} bytes in all"));
+        if names.len() > SCALAR_NAMES_LEN {
+            return bad(format!(
+                "scalar names take {} bytes joined by commas, at most {SCALAR_NAMES_LEN}",
+                names.len()
+            ));
+        }
+        for (i, name) in self.scalars.iter().enumerate() {
+            if !plain_name(name) {
+                return bad(format!("scalar name {name:?} must be [A-Za-z0-9_.-]+, not starting with '.'"));
+            }
+            if self.scalars[..i].contains(name) {
+                return bad(format!("scalar name {name:?} given twice"));
+            }
+        }
+        for (what, value) in [("time_limit_s", self.time_limit_s), ("rate_hz", self.rate_hz)] {
+            if let Some(v) = value
+                && !(v.is_finite() && v > 0.0)
+            {
+                return bad(format!("{what} must be a finite number > 0 (or None), got {v}"));
+            }
         }
         let fits = |v: usize| u32::try_from(v).is_ok();
         if ![self.horizon, self.exec_horizon, self.batch, self.action_dim, self.scalars.len()].into_iter().all(fits) {
@@ -215,6 +246,16 @@ impl Episode {
 
     /// Sends a filled buffer and waits for the verdict (at most the connection's timeout).
     /// A verdict carrying an error code becomes [`ClientError::Rejected`].
+    ///
+    /// Retry-safe: when no verdict has come after half the timeout, the same query (same index,
+    /// a copy of the same payload) is sent once more and the first answer of the two is taken;
+    /// when the daemon let go of the request unanswered while it still runs, it is sent again
+    /// (at most two resends in all, within the timeout). A request not needed any more is
+    /// abandoned: its late answer is never read. The daemon never scores a query twice: it
+    /// drops requests their client abandoned before it reached them and answers a resend of its
+    /// last scored query with that query's verdict. After a timeout
+    /// ([`ClientError::Unavailable`]) checking again is safe too: the next check carries the
+    /// same index and gets the verdict of the query the daemon scored, or is scored itself.
     pub fn check(&mut self, mut buffer: CheckBuffer) -> Result<Verdict, ClientError> {
         if self.ended {
             return Err(ClientError::EpisodeEnded(self.id));
@@ -225,10 +266,52 @@ impl Episode {
                 buffer.episode_id, self.id
             )));
         }
-        buffer.request.user_header_mut().query_index = self.next_query;
-        let pending = buffer.request.send().map_err(ClientError::ipc("sending a check"))?;
+        let index = self.next_query;
+        buffer.request.user_header_mut().query_index = index;
+        let timeout = self.conn.options.timeout;
+        let start = Instant::now();
+        let deadline = start + timeout;
+        let mut retry_at = Some(start + timeout / 2);
+        let mut pending = buffer.request.send().map_err(ClientError::ipc("sending a check"))?;
         self.conn.wake_daemon();
-        let verdict = self.conn.wait(&pending, "check")?;
+        let mut resent: Option<PendingCheck> = None;
+        let mut resends = 0;
+        let verdict = loop {
+            let until = retry_at.map_or(deadline, |t| t.min(deadline));
+            match self.conn.wait_check_until(&pending, resent.as_ref(), until)? {
+                // Only this query's verdict counts (a response to anything else is discarded).
+                Waited::Answer(v) if v.episode_id == self.id && v.query_index == index => break v,
+                Waited::Answer(_) => continue,
+                Waited::NotYet if Instant::now() >= deadline => {
+                    return Err(ClientError::Unavailable(format!("no answer to the check within {timeout:?}")));
+                }
+                Waited::NotYet => {
+                    // Half the timeout without an answer: send the query once more and take the
+                    // first answer of the two. If every request is loaned out, just keep waiting.
+                    retry_at = None;
+                    if let Ok(again) = resend(&self.conn, &pending) {
+                        resent = Some(again);
+                        resends += 1;
+                        self.conn.wake_daemon();
+                    }
+                }
+                Waited::Dropped => {
+                    // The daemon let go of the request(s) unanswered: if it still runs, send again.
+                    self.conn.ensure_daemon_alive()?;
+                    retry_at = None;
+                    let again = if resends < MAX_RESENDS { resend(&self.conn, &pending).ok() } else { None };
+                    let Some(again) = again else {
+                        return Err(ClientError::Unavailable("sentineld dropped the check without answering".into()));
+                    };
+                    pending = again;
+                    resent = None;
+                    resends += 1;
+                    self.conn.wake_daemon();
+                }
+            }
+        };
+        // Dropping `pending` and `resent` abandons whichever is still unanswered: its late
+        // answer is never read.
         if verdict.error != 0 {
             return Err(ClientError::from_wire(verdict.error, &verdict.message));
         }
@@ -352,6 +435,16 @@ impl Episode {
     pub fn is_ended(&self) -> bool {
         self.ended
     }
+}
+
+/// Sends the query of `pending` again: the same header and a copy of its payload, read back
+/// from the request in shared memory.
+fn resend(conn: &Connection, pending: &PendingCheck) -> Result<PendingCheck, ClientError> {
+    let payload: &[f32] = pending.payload();
+    let mut request =
+        conn.check.loan_slice_uninit(payload.len()).map_err(ClientError::ipc("loaning a check to resend"))?;
+    *request.user_header_mut() = *pending.user_header();
+    request.write_from_slice(payload).send().map_err(ClientError::ipc("resending a check"))
 }
 
 impl Drop for Episode {

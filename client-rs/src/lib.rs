@@ -32,7 +32,7 @@ pub use episode::{CheckBuffer, Episode, EpisodeSpec, VlmAnswers};
 pub use error::ClientError;
 pub use sentinel_core::vlm::{self, VlmRecord, VlmState};
 pub use sentinel_core::wire::{self, Verdict};
-pub use status::{DaemonStatus, query_status};
+pub use status::{CalibratedTask, DaemonStatus, RejectedCalibration, StatusDetail, query_status, query_status_detail};
 
 /// A connection to `sentineld`. Cheap to share: episodes hold a reference to it.
 #[derive(Clone)]

@@ -1,5 +1,7 @@
-//! `sentinel status`: one STATUS round trip without registering as a client.
+//! `sentinel status`: one STATUS round trip without registering as a client, and the detailed
+//! status (`STATUS_DETAIL` on `<prefix>/vlm`, JSON: version, calibrations, alarms, recording).
 
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -49,6 +51,7 @@ impl From<&ControlResponse> for DaemonStatus {
 pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, ClientError> {
     let names = ServiceNames::new(prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
     let node = NodeBuilder::new()
+        .config(&crate::connection::iceoryx2_config()?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(ClientError::ipc("node creation"))?;
@@ -83,6 +86,152 @@ pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, Cli
             return Err(ClientError::Unavailable(format!("no status answer within {timeout:?}")));
         }
         // Status is rare and not latency-critical: poll instead of owning a wake-up service.
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// A calibration in force, from [`StatusDetail`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibratedTask {
+    /// The task.
+    pub task: String,
+    /// The calibration file.
+    pub file: String,
+    /// `conformal` or `reference`.
+    pub quantile: String,
+    /// Threshold per detector.
+    pub thresholds: BTreeMap<String, f64>,
+    /// When the daemon loaded it (Unix seconds).
+    pub loaded_unix_s: f64,
+}
+
+/// A calibration file the daemon refuses (its task runs uncalibrated), from [`StatusDetail`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RejectedCalibration {
+    /// The task it leaves uncalibrated.
+    pub task: String,
+    /// The file.
+    pub file: String,
+    /// Why.
+    pub reason: String,
+}
+
+/// The daemon's detailed status (`STATUS_DETAIL`, `docs/wire.md`): the main fields typed, the
+/// whole document in [`StatusDetail::json`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct StatusDetail {
+    /// The daemon's version (`sentineld --version`).
+    pub version: String,
+    /// The wire protocol version it speaks.
+    pub protocol_version: u32,
+    /// Its service prefix.
+    pub prefix: String,
+    /// Its process id.
+    pub pid: u32,
+    /// Seconds since start.
+    pub uptime_s: f64,
+    /// Calibrations in force.
+    pub calibrated: Vec<CalibratedTask>,
+    /// Rejected calibration files.
+    pub rejected: Vec<RejectedCalibration>,
+    /// The JSON document as sent.
+    pub json: serde_json::Value,
+}
+
+impl StatusDetail {
+    /// Reads the typed fields of the daemon's JSON; a missing one is a protocol mismatch.
+    pub fn from_json(json: serde_json::Value) -> Result<StatusDetail, ClientError> {
+        let bad = |what: &str| ClientError::ProtocolMismatch(format!("status detail without {what}"));
+        let text = |v: &serde_json::Value, key: &str| v[key].as_str().map(str::to_owned).ok_or_else(|| bad(key));
+        let calibration = &json["calibration"];
+        let calibrated = calibration["calibrated"]
+            .as_array()
+            .ok_or_else(|| bad("calibration.calibrated"))?
+            .iter()
+            .map(|c| {
+                let thresholds = c["thresholds"]
+                    .as_object()
+                    .ok_or_else(|| bad("thresholds"))?
+                    .iter()
+                    .map(|(k, v)| v.as_f64().map(|v| (k.clone(), v)).ok_or_else(|| bad("a numeric threshold")))
+                    .collect::<Result<_, _>>()?;
+                Ok(CalibratedTask {
+                    task: text(c, "task")?,
+                    file: text(c, "file")?,
+                    quantile: text(c, "quantile")?,
+                    thresholds,
+                    loaded_unix_s: c["loaded_unix_s"].as_f64().ok_or_else(|| bad("loaded_unix_s"))?,
+                })
+            })
+            .collect::<Result<_, ClientError>>()?;
+        let rejected = calibration["rejected"]
+            .as_array()
+            .ok_or_else(|| bad("calibration.rejected"))?
+            .iter()
+            .map(|r| {
+                Ok(RejectedCalibration { task: text(r, "task")?, file: text(r, "file")?, reason: text(r, "reason")? })
+            })
+            .collect::<Result<_, ClientError>>()?;
+        Ok(StatusDetail {
+            version: text(&json, "version")?,
+            protocol_version: json["protocol_version"].as_u64().ok_or_else(|| bad("protocol_version"))? as u32,
+            prefix: text(&json, "prefix")?,
+            pid: json["pid"].as_u64().ok_or_else(|| bad("pid"))? as u32,
+            uptime_s: json["uptime_s"].as_f64().ok_or_else(|| bad("uptime_s"))?,
+            calibrated,
+            rejected,
+            json,
+        })
+    }
+}
+
+/// Asks the daemon serving `prefix` for its detailed status (works with or without a VLM
+/// monitor), waiting at most `timeout`.
+pub fn query_status_detail(prefix: &str, timeout: Duration) -> Result<StatusDetail, ClientError> {
+    let names = ServiceNames::new(prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
+    let node = NodeBuilder::new()
+        .config(&crate::connection::iceoryx2_config()?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(ClientError::ipc("node creation"))?;
+    let name = |n: String| ServiceName::new(&n).map_err(|e| ClientError::InvalidInput(format!("{n:?}: {e:?}")));
+    let service = node
+        .service_builder(&name(names.vlm())?)
+        .request_response::<ControlRequest, [u8]>()
+        .open()
+        .map_err(|e| ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?} ({e:?})")))?;
+    if service.dynamic_config().number_of_servers() == 0 {
+        return Err(ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?}")));
+    }
+    let client = service.client_builder().create().map_err(ClientError::ipc("status client"))?;
+    let wake = node
+        .service_builder(&name(names.daemon_wake())?)
+        .event()
+        .open()
+        .map_err(|e| ClientError::Unavailable(format!("opening {}: {e:?}", names.daemon_wake())))?
+        .notifier_builder()
+        .create()
+        .map_err(ClientError::ipc("daemon notifier"))?;
+    let request = ControlRequest { op: op::STATUS_DETAIL, pid: std::process::id(), ..ControlRequest::default() };
+    let pending = client.send_copy(request).map_err(ClientError::ipc("sending the status request"))?;
+    let _ = wake.notify();
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(answer) = pending.receive().map_err(ClientError::ipc("receiving the status"))? {
+            let json: serde_json::Value = serde_json::from_slice(answer.payload())
+                .map_err(|e| ClientError::ProtocolMismatch(format!("the status detail is not JSON: {e}")))?;
+            let error = json["error"].as_u64().unwrap_or(0) as u32;
+            if error != 0 {
+                let mut message = [0u8; sentinel_core::wire::MESSAGE_LEN];
+                sentinel_core::wire::encode_text(&mut message, json["message"].as_str().unwrap_or(""));
+                return Err(ClientError::from_wire(error, &message));
+            }
+            return StatusDetail::from_json(json);
+        }
+        if Instant::now() >= deadline {
+            return Err(ClientError::Unavailable(format!("no status answer within {timeout:?}")));
+        }
+        // Rare and not latency-critical: poll instead of owning a wake-up service.
         std::thread::sleep(Duration::from_millis(1));
     }
 }

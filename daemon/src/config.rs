@@ -69,6 +69,9 @@ pub struct ServiceConfig {
     pub idle_timeout_s: f64,
     /// Previous requests held zero-copy per client.
     pub held_requests_per_client: usize,
+    /// The private iceoryx2 domain's directory ("": `$SENTINEL_RUNTIME_DIR`, else iceoryx2's
+    /// own domain); see [`crate::runtime`].
+    pub runtime_dir: PathBuf,
 }
 
 /// `[limits]`.
@@ -87,6 +90,12 @@ pub struct LimitsConfig {
     pub max_frame_bytes: usize,
     /// Compute times kept for the percentiles.
     pub compute_history: usize,
+    /// Most multiply-adds one check may cost (`crate::admission::check_madds`).
+    pub max_check_madds: u64,
+    /// Most bytes one open episode may hold (STAC workspace, previous-batch copy, recording buffers).
+    pub max_episode_bytes: u64,
+    /// Most bytes all open episodes together may hold.
+    pub max_open_bytes: u64,
 }
 
 /// `[tasks]`.
@@ -113,6 +122,12 @@ pub struct RecordingConfig {
     pub frames: bool,
     /// Queued episodes above which the writer's backlog is logged.
     pub queue: usize,
+    /// In-memory buffers per recorded episode, bytes (at least one query's worth is kept).
+    pub buffer_bytes: usize,
+    /// Retention: most bytes the finished recordings may hold (0: no limit).
+    pub max_total_bytes: u64,
+    /// Retention: finished recordings older than this many seconds are deleted (0: never).
+    pub max_age_s: f64,
 }
 
 /// How the VLM monitor's alarm combines with STAC's.
@@ -269,6 +284,9 @@ impl DaemonConfig {
                 format!("must be 0..=256, got {}", s.held_requests_per_client),
             );
         }
+        if !s.runtime_dir.as_os_str().is_empty() && !s.runtime_dir.is_absolute() {
+            return invalid("service.runtime_dir", format!("must be an absolute path, got {:?}", s.runtime_dir));
+        }
         let l = &self.limits;
         for (key, value, max) in [
             ("limits.max_batch", l.max_batch, 1 << 16),
@@ -289,6 +307,31 @@ impl DaemonConfig {
         }
         if !(self.tasks.reload_poll_s.is_finite() && self.tasks.reload_poll_s > 0.0) {
             return invalid("tasks.reload_poll_s", format!("must be finite and > 0, got {}", self.tasks.reload_poll_s));
+        }
+        if l.max_check_madds == 0 {
+            return invalid("limits.max_check_madds", "must be at least 1".into());
+        }
+        if l.max_episode_bytes < 1 << 20 {
+            return invalid(
+                "limits.max_episode_bytes",
+                format!("must be at least 1048576, got {}", l.max_episode_bytes),
+            );
+        }
+        if l.max_open_bytes < l.max_episode_bytes {
+            return invalid(
+                "limits.max_open_bytes",
+                format!(
+                    "must be at least limits.max_episode_bytes = {}, got {}",
+                    l.max_episode_bytes, l.max_open_bytes
+                ),
+            );
+        }
+        let r = &self.recording;
+        if !(64 * 1024..=1 << 32).contains(&r.buffer_bytes) {
+            return invalid("recording.buffer_bytes", format!("must be 65536..=4294967296, got {}", r.buffer_bytes));
+        }
+        if !(r.max_age_s.is_finite() && r.max_age_s >= 0.0) {
+            return invalid("recording.max_age_s", format!("must be finite and >= 0, got {}", r.max_age_s));
         }
         if self.recording.queue == 0 {
             return invalid("recording.queue", "must be at least 1".into());
@@ -384,6 +427,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("combin"), "{e}");
+        let e = DaemonConfig::parse("[limits]\nmax_open_bytes = 5", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("limits.max_open_bytes"), "{e}");
+        let e = DaemonConfig::parse("[recording]\nbuffer_bytes = 10", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("recording.buffer_bytes"), "{e}");
+        let e = DaemonConfig::parse("[recording]\nmax_age_s = -1.0", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("recording.max_age_s"), "{e}");
         let e = DaemonConfig::parse("[vlm]\nanswer_wait_s = -1", "f.toml").unwrap_err().to_string();
         assert!(e.contains("vlm.answer_wait_s"), "{e}");
     }

@@ -4,6 +4,7 @@
 use std::time::Instant;
 
 use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::prelude::ipc;
 use sentinel_core::baselines::{output_variance, temporal_min};
 use sentinel_core::calibration::QuantileRule;
@@ -45,6 +46,16 @@ pub struct LatestFrame {
 /// How a check was refused: a wire error code and a short message.
 pub type CheckRefusal = (u32, String);
 
+/// What [`EpisodeState::accept`] made of a check that fits the episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Accepted {
+    /// The next query: score it with this layout.
+    Fresh(CheckLayout),
+    /// A resend of the last scored query (its client missed the answer, e.g. after a timeout):
+    /// answer with [`EpisodeState::last_verdict`], without scoring again.
+    Resend,
+}
+
 /// Everything the daemon keeps per open episode.
 pub struct EpisodeState {
     /// The episode id.
@@ -76,6 +87,10 @@ pub struct EpisodeState {
     pub latest_frame: Option<LatestFrame>,
     /// The VLM monitor's link, when it watches the episode.
     pub vlm: Option<crate::vlm_link::EpisodeVlm>,
+    /// The verdict sent for query `next_query - 1`, answered again to a resend of that index.
+    last_verdict: Verdict,
+    /// The check client port of the owner's node seen last (a cheap ownership test per check).
+    pub check_origin: Option<UniqueClientId>,
 }
 
 /// Who and what an episode is, from BEGIN.
@@ -129,6 +144,8 @@ impl EpisodeState {
             recording,
             latest_frame: None,
             vlm: None,
+            last_verdict: Verdict::default(),
+            check_origin: None,
         }
     }
 
@@ -142,8 +159,9 @@ impl EpisodeState {
         matches!(self.prev, PrevBatch::Held(_))
     }
 
-    /// Checks a request's header against the episode (dims, order); `Ok` gives its layout.
-    pub fn accept(&self, header: &CheckHeader, payload_len: usize) -> Result<CheckLayout, CheckRefusal> {
+    /// Checks a request's header against the episode (dims, length, order): the next query
+    /// (with its layout), or a resend of the last scored one.
+    pub fn accept(&self, header: &CheckHeader, payload_len: usize) -> Result<Accepted, CheckRefusal> {
         let (h, a) = (self.geometry.horizon(), self.geometry.action_dim());
         if header.batch as usize != self.batch
             || header.horizon as usize != h
@@ -165,13 +183,26 @@ impl EpisodeState {
                 format!("payload has {payload_len} floats, header announces {}", layout.total()),
             ));
         }
+        if self.next_query > 0 && header.query_index == self.next_query - 1 {
+            return Ok(Accepted::Resend);
+        }
         if header.query_index != self.next_query {
             return Err((
                 error_code::OUT_OF_ORDER,
                 format!("query index {}, expected {}", header.query_index, self.next_query),
             ));
         }
-        Ok(layout)
+        Ok(Accepted::Fresh(layout))
+    }
+
+    /// Keeps the verdict just sent for the last scored query, for a resend of its index.
+    pub fn remember_verdict(&mut self, verdict: &Verdict) {
+        self.last_verdict = *verdict;
+    }
+
+    /// The verdict of query `next_query - 1` as it was sent.
+    pub fn last_verdict(&self) -> &Verdict {
+        &self.last_verdict
     }
 
     /// Scores one accepted query (payload validated finite) into `verdict`.

@@ -6,18 +6,28 @@
 //! - [`ports`] creates the iceoryx2 services;
 //! - [`server`] runs the event loop and handles requests;
 //! - [`episode_state`] holds the per-episode scoring state;
+//! - [`admission`] refuses episodes over the memory and compute budgets;
 //! - [`catalog`] resolves task settings and calibration thresholds;
+//! - [`alarm_counts`] counts alarms per task and detector for `sentinel status`;
 //! - [`recorder`] records episodes off the hot path;
 //! - [`liveness`] notices dead clients;
+//! - [`runtime`] sets up the daemon's iceoryx2 domain (`service.runtime_dir`);
+//! - [`fds`] fits `service.max_clients` to the file-descriptor limit;
+//! - [`systemd`] tells systemd the daemon is ready and alive (`Type=notify`, watchdog);
 //! - [`vlm_link`] connects episodes to the VLM task-progress monitor;
 //! - [`compute_stats`] keeps compute-time percentiles for `sentinel status`.
 
+pub mod admission;
+pub mod alarm_counts;
 pub mod catalog;
 pub mod compute_stats;
 pub mod config;
 pub mod episode_state;
+pub mod fds;
 pub mod liveness;
 pub mod ports;
 pub mod recorder;
+pub mod runtime;
 pub mod server;
+pub mod systemd;
 pub mod vlm_link;

@@ -9,7 +9,7 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use iceoryx2::node::NodeView;
+use iceoryx2::node::{NodeListFailure, NodeView};
 use iceoryx2::prelude::*;
 
 /// One listing of the nodes.
@@ -70,32 +70,85 @@ pub fn clean_dead_nodes(config: &Config) -> usize {
     dead
 }
 
+/// File descriptors the watcher keeps open (on `/dev/null`) and closes when a listing fails,
+/// so that it can still list the nodes when the process has run out of descriptors.
+const FD_RESERVE: usize = 8;
+/// Shortest time between two warnings about failed listings.
+const WARN_EVERY: Duration = Duration::from_secs(10);
+
+/// Tops `reserve` up to [`FD_RESERVE`] descriptors (as many as can be opened).
+fn refill(reserve: &mut Vec<std::fs::File>) {
+    while reserve.len() < FD_RESERVE {
+        match std::fs::File::open("/dev/null") {
+            Ok(f) => reserve.push(f),
+            Err(_) => break,
+        }
+    }
+}
+
+fn list_nodes(config: &Config, started: Instant) -> Result<LivenessReport, NodeListFailure> {
+    let mut alive = HashSet::new();
+    Node::<ipc::Service>::list(config, |state| {
+        match state {
+            NodeState::Alive(view) => {
+                alive.insert(view.id().value());
+            }
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => {
+                alive.insert(id.value());
+            }
+            NodeState::Dead(view) => {
+                tracing::info!(node = %view.id(), "removing resources of a dead node");
+                let _ = view.try_remove_stale_resources();
+            }
+        }
+        CallbackProgression::Continue
+    })?;
+    Ok(LivenessReport { started, alive })
+}
+
 fn watch(config: Config, period: Duration, stop: Arc<AtomicBool>, sender: Sender<LivenessReport>) {
+    let mut reserve = Vec::with_capacity(FD_RESERVE);
+    refill(&mut reserve);
+    let mut failures = 0u64;
+    let mut last_warning: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
         let started = Instant::now();
-        let mut alive = HashSet::new();
-        let listed = Node::<ipc::Service>::list(&config, |state| {
-            match state {
-                NodeState::Alive(view) => {
-                    alive.insert(view.id().value());
-                }
-                NodeState::Inaccessible(id) | NodeState::Undefined(id) => {
-                    alive.insert(id.value());
-                }
-                NodeState::Dead(view) => {
-                    tracing::info!(node = %view.id(), "removing resources of a dead node");
-                    let _ = view.try_remove_stale_resources();
-                }
+        let listed = match list_nodes(&config, started) {
+            // Out of descriptors, most likely: list again with the reserve's given back.
+            Err(_) if !reserve.is_empty() => {
+                reserve.clear();
+                let again = list_nodes(&config, started);
+                refill(&mut reserve);
+                again
             }
-            CallbackProgression::Continue
-        });
+            other => other,
+        };
         match listed {
-            Ok(()) => {
-                if sender.send(LivenessReport { started, alive }).is_err() {
+            Ok(report) => {
+                if failures > 0 {
+                    tracing::info!(failures, "listing iceoryx2 nodes again");
+                    failures = 0;
+                    last_warning = None;
+                }
+                if sender.send(report).is_err() {
                     return;
                 }
             }
-            Err(e) => tracing::warn!(error = ?e, "cannot list iceoryx2 nodes"),
+            Err(e) => {
+                failures += 1;
+                if last_warning.is_none_or(|t| t.elapsed() >= WARN_EVERY) {
+                    tracing::warn!(
+                        error = ?e,
+                        failures,
+                        reserve = reserve.len(),
+                        "cannot list iceoryx2 nodes: dead clients are not detected until it works again"
+                    );
+                    last_warning = Some(Instant::now());
+                }
+            }
+        }
+        if reserve.len() < FD_RESERVE {
+            refill(&mut reserve);
         }
         // Sleep in small steps so shutdown does not wait a whole period.
         let until = started + period;

@@ -1,10 +1,13 @@
 //! The daemon's iceoryx2 services and ports, created (or re-opened after a crash) at start.
 
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::dynamic_config::request_response::ClientDetails;
+use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, FrameHeader, ServiceNames, Verdict};
 
 use crate::config::DaemonConfig;
@@ -22,6 +25,13 @@ pub struct Ports {
     /// Requests for the VLM answers of an episode (answered with JSON).
     pub vlm: Server<ipc::Service, ControlRequest, (), [u8], ()>,
     names: ServiceNames,
+    control_service: RequestResponseFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    check_service: RequestResponseFactory<ipc::Service, [f32], CheckHeader, Verdict, ()>,
+    /// Most requests the check service can have in flight at once, over every client: the
+    /// capacity of the daemon's per-wake-up receive buffer.
+    pub max_pending_checks: usize,
+    /// The same for the control service.
+    pub max_pending_control: usize,
 }
 
 /// Why the services could not be set up.
@@ -38,6 +48,9 @@ pub enum PortsError {
     /// Another daemon serves the prefix.
     #[error("another sentineld already serves prefix {0:?}")]
     AlreadyServed(String),
+    /// The iceoryx2 domain (`service.runtime_dir`) could not be set up.
+    #[error(transparent)]
+    Runtime(#[from] crate::runtime::RuntimeError),
 }
 
 fn ipc_err<E: core::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> PortsError {
@@ -56,15 +69,15 @@ impl Ports {
     /// borrow it while the ports are in use.
     pub fn create(config: &DaemonConfig) -> Result<(Ports, Listener<ipc::Service>), PortsError> {
         let names = ServiceNames::new(&config.service.prefix).map_err(ipc_err("service prefix"))?;
-        let dead = crate::liveness::clean_dead_nodes(Config::global_config());
+        // The daemon's iceoryx2 domain (service.runtime_dir): every node, listing and clean-up
+        // of the daemon uses its configuration, never iceoryx2's global one.
+        let mut runtime = crate::runtime::Runtime::prepare(&config.service)?;
+        let dead = crate::liveness::clean_dead_nodes(runtime.config());
         if dead > 0 {
             tracing::info!(dead, "removed stale resources of dead nodes");
         }
-        let node = NodeBuilder::new()
-            .name(&NodeName::new("sentineld").map_err(ipc_err("node name"))?)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(ipc_err("creating the node"))?;
+        let node = runtime.create_node("sentineld")?;
+        tracing::info!(runtime_dir = ?runtime.dir(), iceoryx2_prefix = runtime.prefix(), "iceoryx2 domain");
         let s = &config.service;
         let clients = s.max_clients + 8;
         let nodes = s.max_clients + 16;
@@ -138,12 +151,37 @@ impl Ports {
             .create()
             .map_err(ipc_err("vlm server"))?;
         let wake = wake_service.listener_builder().create().map_err(ipc_err("wake-up listener"))?;
-        Ok((Ports { node, control, check, frames, vlm, names }, wake))
+        let max_pending_checks = clients * (s.held_requests_per_client + 2);
+        let max_pending_control = clients * 4;
+        let ports = Ports {
+            node,
+            control,
+            check,
+            frames,
+            vlm,
+            names,
+            control_service,
+            check_service,
+            max_pending_checks,
+            max_pending_control,
+        };
+        Ok((ports, wake))
     }
 
     /// The service names.
     pub fn names(&self) -> &ServiceNames {
         &self.names
+    }
+
+    /// The node that created the control client port `origin` (what a control request's
+    /// `ActiveRequest::origin` names): the sender's real identity, whatever node id it wrote.
+    pub fn control_sender(&self, origin: UniqueClientId) -> Option<u128> {
+        client_node(|f| self.control_service.dynamic_config().list_clients(f), origin)
+    }
+
+    /// The node that created the check client port `origin`.
+    pub fn check_sender(&self, origin: UniqueClientId) -> Option<u128> {
+        client_node(|f| self.check_service.dynamic_config().list_clients(f), origin)
     }
 
     /// A notifier on a client's wake-up service (`None` if the client has none).
@@ -152,4 +190,22 @@ impl Ports {
         let service = self.node.service_builder(&name).event().open().ok()?;
         service.notifier_builder().create().ok()
     }
+}
+
+/// The node id of the client port `origin` of a request-response service, from the service's
+/// dynamic configuration (walks the connected clients; allocates nothing).
+fn client_node(
+    list: impl FnOnce(&mut dyn FnMut(&ClientDetails) -> CallbackProgression),
+    origin: UniqueClientId,
+) -> Option<u128> {
+    let mut node = None;
+    list(&mut |details| {
+        if details.client_id == origin {
+            node = Some(details.node_id.value());
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    });
+    node
 }

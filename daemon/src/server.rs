@@ -7,23 +7,26 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use sentinel_core::episode::EpisodeMeta;
 use sentinel_core::stac::OverlapGeometry;
 use sentinel_core::wire::{
-    CheckHeader, ControlRequest, ControlResponse, MAX_DETECTORS, PROTOCOL_VERSION, Verdict, control_flags, decode_text,
-    detector, encode_text, error_code, op, success_label,
+    CheckHeader, ControlRequest, ControlResponse, MAX_DETECTORS, PROTOCOL_VERSION, Verdict, check_flags, control_flags,
+    decode_text, detector, encode_text, error_code, op, success_label,
 };
 
 use crate::catalog::TaskCatalog;
 use crate::compute_stats::ComputeHistory;
 use crate::config::{DaemonConfig, WakeMode, optional_dir};
-use crate::episode_state::{CheckRefusal, CheckRequest, EpisodeScoring, EpisodeSetup, EpisodeState, first_bad_value};
+use crate::episode_state::{
+    Accepted, CheckRefusal, CheckRequest, EpisodeScoring, EpisodeSetup, EpisodeState, first_bad_value,
+};
 use crate::liveness::LivenessWatcher;
 use crate::ports::Ports;
-use crate::recorder::{Recorder, Recording, VlmAnswers};
+use crate::recorder::{Recorder, VlmAnswers};
 use crate::vlm_link::VlmHub;
 
 type ControlRequestIn = ActiveRequest<ipc::Service, ControlRequest, (), ControlResponse, ()>;
@@ -72,11 +75,23 @@ pub struct Daemon {
     frames_refused: u64,
     started: Instant,
     recorder: Option<Recorder>,
+    /// Bytes each open episode was admitted with (`crate::admission`), and their sum.
+    admitted: HashMap<u64, u64>,
+    open_bytes: u64,
     liveness: LivenessWatcher,
     signals: SignalFlags,
     last_reload_scan: Instant,
     shutting_down: bool,
     vlm: Option<VlmHub>,
+    /// Checks received in this wake-up, served in arrival order (preallocated: every request
+    /// the check service can have in flight).
+    pending_checks: Vec<CheckRequest>,
+    /// Control requests received in this wake-up.
+    pending_control: Vec<ControlRequestIn>,
+    /// Checks dropped unserved because their client had given up on them.
+    checks_abandoned: u64,
+    /// Alarms per task (STATUS_DETAIL), and per open episode what already alarmed.
+    alarms: crate::alarm_counts::AlarmCounts,
 }
 
 /// Why the daemon could not start.
@@ -85,9 +100,6 @@ pub enum StartError {
     /// Services.
     #[error(transparent)]
     Ports(#[from] crate::ports::PortsError),
-    /// Calibration files.
-    #[error(transparent)]
-    Catalog(#[from] crate::catalog::CatalogError),
     /// Threads.
     #[error("cannot start a thread: {0}")]
     Thread(#[from] std::io::Error),
@@ -99,18 +111,52 @@ pub enum StartError {
     Vlm(#[from] crate::vlm_link::VlmStartError),
 }
 
+/// A task or scalar name: `[A-Za-z0-9_.-]+`, not starting with `.` (it becomes a file name).
+fn plain_name(name: &str) -> bool {
+    let plain = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+    !name.is_empty() && !name.starts_with('.') && name.chars().all(plain)
+}
+
 fn unix_nanos() -> u128 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0)
+}
+
+/// Logs what a calibration (re)load found: every newly rejected file as an error (once per
+/// file and reason; rejected files are retried at every poll), and a change of what is in force.
+fn log_calibration_report(report: &crate::catalog::ReloadReport, forced: bool) {
+    if let Some(e) = &report.folder_error {
+        tracing::error!(error = %e, "no calibration is in force: every task is UNCALIBRATED");
+    }
+    for r in &report.newly_rejected {
+        tracing::error!(
+            task = r.task,
+            file = %r.path.display(),
+            error = %r.reason,
+            "calibration file rejected: task {:?} is UNCALIBRATED (no STAC alarm) until it is fixed",
+            r.task
+        );
+    }
+    if report.changed || forced {
+        tracing::info!(
+            calibrated_tasks = report.calibrated,
+            rejected_files = report.rejected,
+            forced,
+            "calibrations reloaded"
+        );
+    }
 }
 
 impl Daemon {
     /// Sets everything up: services, calibrations, the recorder and the liveness watcher.
     pub fn start(config: DaemonConfig, signals: SignalFlags) -> Result<(Daemon, Listener<ipc::Service>), StartError> {
-        let catalog = TaskCatalog::load(optional_dir(&config.tasks.dir), optional_dir(&config.tasks.calibration_dir))?;
+        // Never fails: a bad calibration file leaves its task uncalibrated, the others are served.
+        let (catalog, report) =
+            TaskCatalog::load(optional_dir(&config.tasks.dir), optional_dir(&config.tasks.calibration_dir));
+        log_calibration_report(&report, false);
         let vlm = VlmHub::start(&config.vlm, optional_dir(&config.recording.dir))?;
         let (ports, wake) = Ports::create(&config)?;
         let recorder = match optional_dir(&config.recording.dir) {
-            Some(_) => Some(Recorder::start(config.recording.queue)?),
+            Some(_) => Some(Recorder::start(&config.recording, config.service.max_episodes)?),
             None => None,
         };
         let liveness =
@@ -119,15 +165,19 @@ impl Daemon {
         tracing::info!(
             prefix = ports.names().prefix(),
             calibrated_tasks = catalog.calibrated_tasks(),
+            rejected_calibrations = catalog.rejected().count(),
             recording = ?optional_dir(&config.recording.dir),
             wake = ?config.service.wake,
             vlm = vlm.is_some(),
             "sentineld ready"
         );
+        let (pending_checks, pending_control) = (ports.max_pending_checks, ports.max_pending_control);
         let daemon = Daemon {
             history: ComputeHistory::new(config.limits.compute_history),
             episodes: HashMap::with_capacity(config.service.max_episodes),
             clients: HashMap::with_capacity(config.service.max_clients),
+            admitted: HashMap::with_capacity(config.service.max_episodes),
+            open_bytes: 0,
             config,
             ports,
             catalog,
@@ -143,6 +193,10 @@ impl Daemon {
             last_reload_scan: Instant::now(),
             shutting_down: false,
             vlm,
+            pending_checks: Vec::with_capacity(pending_checks),
+            pending_control: Vec::with_capacity(pending_control),
+            checks_abandoned: 0,
+            alarms: crate::alarm_counts::AlarmCounts::default(),
         };
         Ok((daemon, wake))
     }
@@ -151,21 +205,19 @@ impl Daemon {
         self.ports.node.id().value()
     }
 
-    /// Serves every pending control request, check and frame; returns how many. One request
-    /// per port per round, so a client sending checks back to back cannot starve the control
-    /// port or the frames.
+    /// Serves every pending control request, check, frame and VLM request; returns how many.
+    ///
+    /// Fair to every client: iceoryx2 0.10's `Server::receive` scans the client connections
+    /// from the first one every time, so taking one request per round lets early clients that
+    /// send back to back starve a later one. Each round therefore first receives *every*
+    /// request waiting on the control and check ports (into preallocated buffers), then serves
+    /// them in that order; between two checks it also serves a waiting control request and the
+    /// frames, so neither waits behind a whole round of checks.
     pub fn drain(&mut self) -> usize {
         let mut served = 0;
         loop {
-            let mut round = 0;
-            if let Ok(Some(request)) = self.ports.control.receive() {
-                self.handle_control(request);
-                round += 1;
-            }
-            if let Ok(Some(request)) = self.ports.check.receive() {
-                self.handle_check(request);
-                round += 1;
-            }
+            let mut round = self.serve_control();
+            round += self.serve_checks();
             round += self.drain_frames();
             if let Ok(Some(request)) = self.ports.vlm.receive() {
                 self.handle_vlm(request);
@@ -176,6 +228,57 @@ impl Daemon {
             }
             served += round;
         }
+    }
+
+    /// Receives every waiting control request, then serves them in arrival order.
+    fn serve_control(&mut self) -> usize {
+        let mut pending = std::mem::take(&mut self.pending_control);
+        while pending.len() < pending.capacity() {
+            match self.ports.control.receive() {
+                Ok(Some(request)) => pending.push(request),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "cannot receive control requests");
+                    break;
+                }
+            }
+        }
+        let n = pending.len();
+        for request in pending.drain(..) {
+            self.handle_control(request);
+        }
+        self.pending_control = pending;
+        n
+    }
+
+    /// Receives every waiting check (at most one round's worth: what the service can hold in
+    /// flight), then serves them in arrival order, with control requests and frames between.
+    fn serve_checks(&mut self) -> usize {
+        let mut pending = std::mem::take(&mut self.pending_checks);
+        while pending.len() < pending.capacity() {
+            match self.ports.check.receive() {
+                Ok(Some(request)) => pending.push(request),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "cannot receive checks");
+                    break;
+                }
+            }
+        }
+        let mut n = pending.len();
+        let last = n.saturating_sub(1);
+        for (i, request) in pending.drain(..).enumerate() {
+            self.handle_check(request);
+            if i < last {
+                if let Ok(Some(request)) = self.ports.control.receive() {
+                    self.handle_control(request);
+                    n += 1;
+                }
+                n += self.drain_frames();
+            }
+        }
+        self.pending_checks = pending;
+        n
     }
 
     fn notify_client(&self, node_id: u128) {
@@ -206,12 +309,21 @@ impl Daemon {
     }
 
     fn handle_control(&mut self, active: ControlRequestIn) {
-        let request = *active.payload();
+        let mut request = *active.payload();
         let mut response = ControlResponse { op: request.op, ..ControlResponse::default() };
+        let identified = self.identify(&mut request, active.origin());
+        let unknown_flags = request.flags & !control_flags::WANTS_WAKE;
         let result = if request.protocol_version != PROTOCOL_VERSION {
             Err((
                 error_code::PROTOCOL_VERSION,
                 format!("client speaks protocol {}, sentineld {PROTOCOL_VERSION}", request.protocol_version),
+            ))
+        } else if let Err(refusal) = identified {
+            Err(refusal)
+        } else if unknown_flags != 0 {
+            Err((
+                error_code::BAD_REQUEST,
+                format!("unknown ControlRequest flag bits {unknown_flags:#x} (known: 1 = WANTS_WAKE)"),
             ))
         } else {
             match request.op {
@@ -234,6 +346,22 @@ impl Daemon {
         }
         drop(active);
         self.notify_client(request.node_id());
+    }
+
+    /// Sets the request's node id to its sender's real one: the node of the control client port
+    /// it came from (`node_id` 0 means "not stated"). Claiming another node's id is refused.
+    /// When iceoryx2 cannot tell (the port just went away), the stated id stays.
+    fn identify(&self, request: &mut ControlRequest, origin: UniqueClientId) -> Result<(), CheckRefusal> {
+        let Some(real) = self.ports.control_sender(origin) else { return Ok(()) };
+        let stated = request.node_id();
+        if stated != 0 && stated != real {
+            return Err((
+                error_code::BAD_REQUEST,
+                format!("node_id {stated:032x} is not the sender's node id {real:032x}"),
+            ));
+        }
+        request.set_node_id(real);
+        Ok(())
     }
 
     fn hello(&mut self, r: &ControlRequest) -> Result<(), CheckRefusal> {
@@ -271,12 +399,17 @@ impl Daemon {
         };
         let task = text(&r.task, "task")?;
         // The name becomes a file name (task settings, recordings): no separators, no dot files.
-        let plain = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
-        if task.is_empty() || task.starts_with('.') || !task.chars().all(plain) {
+        if !plain_name(&task) {
             return Err((
                 error_code::BAD_REQUEST,
                 format!("task name {task:?} must be [A-Za-z0-9_.-]+, not starting with '.'"),
             ));
+        }
+        // 0 means "not given"; anything else must be a finite, positive number.
+        for (name, value) in [("time_limit_s", r.time_limit_s), ("rate_hz", r.rate_hz)] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err((error_code::BAD_REQUEST, format!("{name} = {value} must be finite and >= 0 (0: none)")));
+            }
         }
         let description = text(&r.description, "description")?;
         let names_text = text(&r.scalar_names, "scalar_names")?;
@@ -312,6 +445,18 @@ impl Daemon {
         if scalars.len() != s {
             return Err((error_code::BAD_REQUEST, format!("{} scalar names for scalar_count {s}", scalars.len())));
         }
+        // Scalar names become detector names and recorded column names: plain, and unique.
+        for (i, name) in scalars.iter().enumerate() {
+            if !plain_name(name) {
+                return Err((
+                    error_code::BAD_REQUEST,
+                    format!("scalar name {name:?} must be [A-Za-z0-9_.-]+, not starting with '.'"),
+                ));
+            }
+            if scalars[..i].contains(name) {
+                return Err((error_code::BAD_REQUEST, format!("scalar name {name:?} given twice")));
+            }
+        }
         let plan = self.catalog.plan(&task).map_err(|e| (error_code::BAD_REQUEST, e.to_string()))?;
         if let Some((th, tk, ta)) = plan.shape
             && (th, tk, ta) != (h, k, a)
@@ -323,6 +468,21 @@ impl Daemon {
         }
         let geometry = OverlapGeometry::new(h, k, a, plan.stac.mask.as_deref())
             .map_err(|e| (error_code::DIMS_MISMATCH, e.to_string()))?;
+        // Admission by cost: memory held while open, compute of the worst check.
+        let recorder = self.recorder.as_ref().filter(|_| self.config.records(&task));
+        let recording_bytes = recorder.map_or(0, |rec| rec.layout(b, h * a, s).memory_bytes());
+        let cost = crate::admission::episode_cost(b as u64, h as u64, a as u64, geometry.dim() as u64, recording_bytes);
+        crate::admission::admit(&cost, &self.config.limits, self.open_bytes)
+            .map_err(|m| (error_code::LIMIT_EXCEEDED, m))?;
+        // The workspace is allocated infallibly: make sure the memory is there first.
+        let mut probe: Vec<u8> = Vec::new();
+        if probe.try_reserve_exact(cost.workspace_bytes as usize).is_err() {
+            return Err((
+                error_code::LIMIT_EXCEEDED,
+                format!("cannot allocate {} bytes for the STAC workspace", cost.workspace_bytes),
+            ));
+        }
+        drop(probe);
         let slot_of = |name: &str| -> Option<usize> {
             detector::FIXED_NAMES.iter().position(|n| *n == name).or_else(|| {
                 let scalar = name.strip_prefix("scalar_")?;
@@ -366,18 +526,20 @@ impl Daemon {
         let positive = |v: f64| (v.is_finite() && v > 0.0).then_some(v);
         let rate_hz = positive(r.rate_hz).or(plan.rate_hz).unwrap_or(10.0);
         let time_limit_s = positive(r.time_limit_s);
-        let recording = self.config.records(&task).then(|| {
-            let mut meta = EpisodeMeta::new(task.clone(), h, k, a, rate_hz);
-            meta.description = (!description.is_empty()).then(|| description.clone());
-            meta.time_limit_s = time_limit_s;
-            meta.scalars = scalars.clone();
-            meta.extra.insert("episode_id".into(), serde_json::json!(format!("{id:016x}")));
-            meta.extra.insert("recorded_by".into(), serde_json::json!("sentineld"));
-            let expected = time_limit_s.map_or(256, |t| ((t * rate_hz / k as f64).ceil() as usize + 2).min(100_000));
-            let millis = unix_nanos() / 1_000_000;
-            let dir: PathBuf = self.config.recording.dir.join(&task).join(format!("{millis}-{id:016x}"));
-            Recording::new(meta, b, expected, dir, self.config.recording.frames)
-        });
+        let recording = match recorder {
+            Some(recorder) => {
+                let mut meta = EpisodeMeta::new(task.clone(), h, k, a, rate_hz);
+                meta.description = (!description.is_empty()).then(|| description.clone());
+                meta.time_limit_s = time_limit_s;
+                meta.scalars = scalars.clone();
+                meta.extra.insert("episode_id".into(), serde_json::json!(format!("{id:016x}")));
+                meta.extra.insert("recorded_by".into(), serde_json::json!("sentineld"));
+                let millis = unix_nanos() / 1_000_000;
+                let dir: PathBuf = self.config.recording.dir.join(&task).join(format!("{millis}-{id:016x}"));
+                Some(recorder.open(id, dir, meta, b).map_err(|e| (error_code::LIMIT_EXCEEDED, e.to_string()))?)
+            }
+            None => None,
+        };
         let uncalibrated = scoring.rule.is_none();
         let vlm = self.vlm.as_ref().and_then(|hub| match hub.begin(&task, &description, time_limit_s, rate_hz, k) {
             Ok(v) => Some(v),
@@ -393,11 +555,29 @@ impl Daemon {
         let mut state = EpisodeState::new(setup, scoring, recording);
         state.vlm = vlm;
         self.episodes.insert(id, state);
+        self.admitted.insert(id, cost.memory_bytes());
+        self.open_bytes += cost.memory_bytes();
         self.episodes_begun += 1;
         response.episode_id = id;
         if uncalibrated {
             response.flags |= control_flags::UNCALIBRATED;
         }
+        if let (true, Some(problem)) = (uncalibrated, &plan.calibration_problem) {
+            // Loud: the task was meant to be calibrated. The message travels with the success.
+            tracing::error!(
+                episode = format!("{id:016x}"),
+                task,
+                problem,
+                "episode begun UNCALIBRATED: its calibration file is rejected"
+            );
+            encode_text(&mut response.message, &format!("uncalibrated: {problem}"));
+        }
+        let slot_names = detector::FIXED_NAMES
+            .iter()
+            .map(|n| Some((*n).to_owned()))
+            .chain(scalars.iter().map(|n| Some(format!("scalar_{n}"))))
+            .collect();
+        self.alarms.begun(id, &task, slot_names, uncalibrated);
         tracing::info!(episode = format!("{id:016x}"), task, b, h, k, a, pid = r.pid, uncalibrated, "episode begun");
         Ok(())
     }
@@ -414,8 +594,14 @@ impl Daemon {
     fn end(&mut self, r: &ControlRequest, response: &mut ControlResponse) -> Result<(), CheckRefusal> {
         // Frames published before the END belong to the episode.
         self.drain_frames();
-        if !self.episodes.contains_key(&r.episode_id) {
+        let Some(episode) = self.episodes.get(&r.episode_id) else {
             return Err(self.episode_gone(r.episode_id));
+        };
+        if episode.client != 0 && episode.client != r.node_id() {
+            return Err((
+                error_code::NOT_OWNER,
+                format!("episode {:016x} belongs to the client that began it", r.episode_id),
+            ));
         }
         let success = match r.success {
             success_label::SUCCESS => Some(true),
@@ -447,6 +633,7 @@ impl Daemon {
     /// Closes an episode: releases its borrowed request and hands its recording to the writer.
     fn finalise(&mut self, id: u64, success: Option<bool>, aborted: bool, why: &str) {
         let Some(mut episode) = self.episodes.remove(&id) else { return };
+        self.alarms.ended(id);
         if episode.release_previous()
             && let Some(c) = self.clients.get_mut(&episode.client)
         {
@@ -473,25 +660,50 @@ impl Daemon {
                 wait_until: Instant::now() + Duration::from_secs_f64(wait),
             }
         });
-        if let (Some(recording), Some(recorder)) = (episode.recording.take(), self.recorder.as_ref()) {
-            let (dir, recorded) = recording.finish(success, aborted);
-            recorder.submit(dir, recorded, vlm);
+        if let Some(recording) = episode.recording.take() {
+            recording.finish(success, aborted, vlm);
+        }
+        if let Some(bytes) = self.admitted.remove(&id) {
+            self.open_bytes -= bytes;
         }
     }
 
     fn handle_check(&mut self, active: CheckRequest) {
         let start = Instant::now();
+        if !active.is_connected() {
+            // Its client gave up on it (timed out and resent, or left): not scored, so that the
+            // resend is, and nobody is answered.
+            self.checks_abandoned += 1;
+            tracing::debug!(abandoned = self.checks_abandoned, "check abandoned by its client, dropped unserved");
+            return;
+        }
         let header = *active.user_header();
         let mut verdict =
             Verdict { episode_id: header.episode_id, query_index: header.query_index, ..Verdict::default() };
-        let result = self.score_check(&header, active.payload(), &mut verdict);
-        verdict.compute_us = start.elapsed().as_secs_f64() * 1e6;
+        let result = self.score_check(&header, active.payload(), active.origin(), &mut verdict);
+        // A resend is answered with the verdict as first sent (flags, compute time included).
+        let resend = matches!(result, Ok(Accepted::Resend));
+        if resend {
+            tracing::debug!(query = header.query_index, "check resent: answered with the verdict first sent");
+        }
+        if result.is_ok()
+            && !resend
+            && let Some(recording) = self.episodes.get(&header.episode_id).and_then(|e| e.recording.as_ref())
+            && recording.failed()
+        {
+            verdict.flags |= sentinel_core::wire::verdict_flags::RECORDING_FAILED;
+        }
+        if !resend {
+            verdict.compute_us = start.elapsed().as_secs_f64() * 1e6;
+        }
         if let Err((code, message)) = &result {
             verdict.error = *code;
             encode_text(&mut verdict.message, message);
         }
         self.checks_served += 1;
-        self.history.record(verdict.compute_us);
+        if !resend {
+            self.history.record(verdict.compute_us);
+        }
         if let Err(e) = active.send_copy(verdict) {
             tracing::warn!(error = ?e, "cannot answer a check");
         }
@@ -499,7 +711,11 @@ impl Daemon {
             return; // unknown episode: nobody to wake but the sender, who polls on its slice
         };
         let client_id = episode.client;
-        if result.is_ok() {
+        if let Err((error_code::NOT_OWNER, _)) = result {
+            return; // the owner asked nothing; the sender polls on its request
+        }
+        if let Ok(Accepted::Fresh(_)) = result {
+            episode.remember_verdict(&verdict);
             let limit = self.config.service.held_requests_per_client;
             let client = self.clients.get_mut(&client_id);
             let held = client.as_ref().map_or(0, |c| c.held);
@@ -519,16 +735,26 @@ impl Daemon {
         );
     }
 
+    /// Validates a check and scores it (`Fresh`), or answers a resend of the last scored query
+    /// with its verdict (`Resend`).
     fn score_check(
         &mut self,
         header: &CheckHeader,
         payload: &[f32],
+        origin: UniqueClientId,
         verdict: &mut Verdict,
-    ) -> Result<(), CheckRefusal> {
+    ) -> Result<Accepted, CheckRefusal> {
         if header.protocol_version != PROTOCOL_VERSION {
             return Err((
                 error_code::PROTOCOL_VERSION,
                 format!("client speaks protocol {}, sentineld {PROTOCOL_VERSION}", header.protocol_version),
+            ));
+        }
+        let unknown_flags = header.flags & !check_flags::HAS_EXECUTED;
+        if unknown_flags != 0 {
+            return Err((
+                error_code::BAD_REQUEST,
+                format!("unknown CheckHeader flag bits {unknown_flags:#x} (known: 1 = HAS_EXECUTED)"),
             ));
         }
         let l = &self.config.limits;
@@ -549,8 +775,29 @@ impl Daemon {
             return Err(self.episode_gone(header.episode_id));
         }
         let episode = self.episodes.get_mut(&header.episode_id).expect("checked");
+        if episode.check_origin != Some(origin) {
+            // A check port not seen on this episode yet: it must belong to the owner's node
+            // (an episode begun by an unidentified node is bound to its first check port).
+            let owned = match episode.client {
+                0 => episode.check_origin.is_none(),
+                owner => self.ports.check_sender(origin) == Some(owner),
+            };
+            if !owned {
+                return Err((
+                    error_code::NOT_OWNER,
+                    format!("episode {:016x} belongs to the client that began it", header.episode_id),
+                ));
+            }
+            episode.check_origin = Some(origin);
+        }
         episode.last_activity = Instant::now();
-        let layout = episode.accept(header, payload.len())?;
+        let layout = match episode.accept(header, payload.len())? {
+            Accepted::Fresh(layout) => layout,
+            Accepted::Resend => {
+                *verdict = *episode.last_verdict();
+                return Ok(Accepted::Resend);
+            }
+        };
         if let Some(i) = first_bad_value(payload) {
             let chunk = episode.geometry.chunk_len();
             let a = episode.geometry.action_dim();
@@ -568,7 +815,41 @@ impl Daemon {
         if let Some(vlm) = &episode.vlm {
             vlm.on_check(header.query_index, verdict);
         }
-        Ok(())
+        self.alarms.verdict(header.episode_id, verdict);
+        Ok(Accepted::Fresh(layout))
+    }
+
+    /// The JSON answer to `STATUS_DETAIL` (`docs/wire.md`): version, uptime, counters, limits,
+    /// calibrations in force and rejected, alarm counts, recording and VLM state. Holds no
+    /// secret (the VLM key is never part of the daemon's state that is shown).
+    fn status_detail(&self) -> serde_json::Value {
+        let finite = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
+        let [p50, p99, p999, max] = self.history.percentiles();
+        let l = &self.config.limits;
+        let uptime = self.started.elapsed().as_secs_f64();
+        serde_json::json!({
+            "error": 0,
+            "message": "",
+            "version": env!("CARGO_PKG_VERSION"),
+            "protocol_version": PROTOCOL_VERSION,
+            "prefix": self.ports.names().prefix(),
+            "pid": std::process::id(),
+            "uptime_s": uptime,
+            "started_unix_s": (unix_nanos() as f64 / 1e9) - uptime,
+            "clients": self.clients.len(),
+            "open_episodes": self.episodes.len(),
+            "episodes_begun": self.episodes_begun,
+            "checks_served": self.checks_served,
+            "frames_refused": self.frames_refused,
+            "compute_us": {"p50": finite(p50), "p99": finite(p99), "p999": finite(p999), "max": finite(max),
+                           "samples": self.history.len()},
+            "limits": {"max_batch": l.max_batch, "max_horizon": l.max_horizon, "max_action_dim": l.max_action_dim,
+                       "max_scalars": l.max_scalars, "max_frame_bytes": l.max_frame_bytes},
+            "calibration": self.catalog.status_json(),
+            "alarms": self.alarms.to_json(),
+            "recording": self.recorder.as_ref().map(|r| serde_json::to_value(r.stats()).unwrap_or_default()),
+            "vlm": self.vlm.as_ref().map(VlmHub::status_json),
+        })
     }
 
     /// A client asks for the VLM answers of an episode (open, or recently ended).
@@ -583,9 +864,13 @@ impl Daemon {
                     format!("client speaks protocol {}, sentineld {PROTOCOL_VERSION}", request.protocol_version),
                 )),
             ),
+            _ if request.op == op::STATUS_DETAIL => serde_json::to_vec(&self.status_detail()).unwrap_or_else(|e| {
+                format!(r#"{{"error":{},"message":"cannot encode the status: {e}"}}"#, error_code::INTERNAL)
+                    .into_bytes()
+            }),
             _ if request.op != op::VLM_ANSWERS => crate::vlm_link::reply(
                 id,
-                Err((error_code::BAD_REQUEST, format!("op {} on the vlm service (expected 6)", request.op))),
+                Err((error_code::BAD_REQUEST, format!("op {} on the vlm service (expected 6 or 7)", request.op))),
             ),
             (None, _) => crate::vlm_link::reply(
                 id,
@@ -686,13 +971,8 @@ impl Daemon {
         if forced || self.last_reload_scan.elapsed() >= poll {
             self.last_reload_scan = Instant::now();
             if forced || self.catalog.changed() {
-                match self.catalog.reload() {
-                    Ok(n) => tracing::info!(calibrated_tasks = n, forced, "calibrations reloaded"),
-                    Err(e) => {
-                        self.catalog.accept_current_stamps();
-                        tracing::error!(error = %e, "calibrations not reloaded; the previous ones stay in force");
-                    }
-                }
+                let report = self.catalog.reload();
+                log_calibration_report(&report, forced);
             }
         }
     }
@@ -735,6 +1015,8 @@ impl Daemon {
 /// Runs the daemon until SIGTERM or SIGINT.
 pub fn run(config: DaemonConfig, signals: SignalFlags) -> Result<(), StartError> {
     let (mut daemon, wake) = Daemon::start(config, signals)?;
+    // systemd (Type=notify): READY=1 once the loop can serve, WATCHDOG=1 from every tick.
+    let mut systemd = crate::systemd::SystemdNotifier::from_env();
     let tick = daemon.tick();
     match daemon.wake_mode() {
         WakeMode::Event => {
@@ -745,6 +1027,7 @@ pub fn run(config: DaemonConfig, signals: SignalFlags) -> Result<(), StartError>
             let _listener_guard =
                 waitset.attach_notification(&wake).map_err(|e| StartError::WaitSet(format!("{e:?}")))?;
             let _tick_guard = waitset.attach_interval(tick).map_err(|e| StartError::WaitSet(format!("{e:?}")))?;
+            systemd.ready("serving");
             let mut last_tick = Instant::now();
             while !daemon.terminate_requested() {
                 if let Err(e) = waitset.wait_and_process_once(|_| CallbackProgression::Continue) {
@@ -756,10 +1039,12 @@ pub fn run(config: DaemonConfig, signals: SignalFlags) -> Result<(), StartError>
                 if last_tick.elapsed() >= tick {
                     last_tick = Instant::now();
                     daemon.housekeeping();
+                    systemd.watchdog();
                 }
             }
         }
         WakeMode::BusyPoll => {
+            systemd.ready("serving");
             let mut last_tick = Instant::now();
             while !daemon.terminate_requested() {
                 let _ = wake.try_wait(|_| {});
@@ -769,11 +1054,13 @@ pub fn run(config: DaemonConfig, signals: SignalFlags) -> Result<(), StartError>
                 if last_tick.elapsed() >= tick {
                     last_tick = Instant::now();
                     daemon.housekeeping();
+                    systemd.watchdog();
                 }
             }
         }
     }
     tracing::info!("termination requested");
+    systemd.stopping();
     daemon.shutdown();
     Ok(())
 }

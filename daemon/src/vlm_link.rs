@@ -105,6 +105,17 @@ impl VlmHub {
     pub fn answer_wait_s(&self) -> f64 {
         self.section.answer_wait_s
     }
+
+    /// The monitor for `STATUS_DETAIL`: provider kind, model and how many ended episodes are
+    /// kept (never the key, nor the base URL, which may carry credentials).
+    pub fn status_json(&self) -> serde_json::Value {
+        let p = &self.monitor.config().provider;
+        serde_json::json!({
+            "provider": format!("{:?}", p.kind),
+            "model": p.model,
+            "ended_kept": self.ended.len(),
+        })
+    }
 }
 
 impl EpisodeVlm {

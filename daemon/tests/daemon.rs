@@ -55,7 +55,8 @@ fn client_process() {
     std::fs::write(&plan.out, out).unwrap();
 }
 
-const CALIBRATION: &str = r#"format = "sentinel.calibration.v1"
+/// The body of a calibration file; [`calibration`] seals it (`[end]` table with its CRC-32).
+const CALIBRATION: &str = r#"format = "sentinel.calibration.v2"
 task = "itest"
 delta = 0.05
 quantile = "conformal"
@@ -70,10 +71,14 @@ stac_mmd = 0.3
 temporal_min = 0.001
 "#;
 
+fn calibration() -> String {
+    sentinel_core::calibration::seal(CALIBRATION)
+}
+
 #[test]
 fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     let daemon = DaemonProcess::start("full", "");
-    std::fs::write(daemon.calibrations().join("itest.toml"), CALIBRATION).unwrap();
+    std::fs::write(daemon.calibrations().join("itest.toml"), calibration()).unwrap();
     // The daemon polls the folder every 0.2 s; begin only once it is calibrated.
     let monitor = connect(&daemon.prefix);
     let (b, h, k, a) = (24, 8, 4, 3);
@@ -114,13 +119,14 @@ fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
     );
     episode.end(Some(true)).unwrap();
 
-    let mut dirs = Vec::new();
+    // Earlier uncalibrated probe episodes are recorded too (aborted = false, 0 queries), maybe
+    // first: wait for ours.
+    let mut recorded: Vec<Episode> = Vec::new();
     wait_until(Duration::from_secs(10), "the recording", || {
-        dirs = recorded_episodes(&daemon.recordings(), "itest");
-        !dirs.is_empty()
+        let dirs = recorded_episodes(&daemon.recordings(), "itest");
+        recorded = dirs.iter().map(|d| Episode::load(d).unwrap()).collect();
+        recorded.iter().any(|e| e.queries == queries)
     });
-    // Earlier uncalibrated probe episodes are recorded too (aborted = false, 0 queries): pick ours.
-    let recorded: Vec<Episode> = dirs.iter().map(|d| Episode::load(d).unwrap()).collect();
     let rec = recorded.iter().find(|e| e.queries == queries).expect("the 12-query episode");
     assert_eq!(rec.meta.success, Some(true));
     assert!(!rec.meta.aborted);
@@ -356,7 +362,7 @@ fn calibrations_reload_on_sighup_and_on_change() {
     let e = monitor.begin(EpisodeSpec::new("itest", 8, 4, 16, 3)).unwrap();
     assert!(e.uncalibrated());
     drop(e);
-    std::fs::write(daemon.calibrations().join("itest.toml"), CALIBRATION).unwrap();
+    std::fs::write(daemon.calibrations().join("itest.toml"), calibration()).unwrap();
     daemon.signal(libc::SIGHUP);
     wait_until(Duration::from_secs(5), "the reloaded calibration", || {
         !monitor.begin(EpisodeSpec::new("itest", 8, 4, 16, 3)).unwrap().uncalibrated()

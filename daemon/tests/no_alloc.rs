@@ -2,7 +2,9 @@
 //! (validation, distances, baselines, verdict, keeping the previous request) under an
 //! allocation counter that attributes each allocation by its backtrace. Allocations inside
 //! iceoryx2 (an `Arc` per received request and per response in 0.10) are counted and
-//! reported, not ours to remove here; the STAC kernels count as ours.
+//! reported, not ours to remove here; the STAC kernels count as ours. With recording on, each
+//! query is copied into a recording block reserved at BEGIN, full blocks go to the writer
+//! through a preallocated channel and come back through a pool: still nothing of ours.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -71,16 +73,13 @@ fn counted<T>(f: impl FnOnce() -> T) -> (T, usize, usize) {
     (out, ALLOCATIONS.with(Cell::get), FOREIGN.with(Cell::get))
 }
 
-#[test]
-fn serving_a_check_allocates_nothing_of_its_own() {
-    let prefix = format!("sentinel-test/noalloc-{}", std::process::id());
-    let config = DaemonConfig::parse(
-        &format!(
-            "[service]\nprefix = \"{prefix}\"\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n"
-        ),
-        "test",
-    )
-    .unwrap();
+/// Begins an episode (B = 64, h = 16, k = 8, |A| = 2) on a daemon started in this process from
+/// `config` (TOML without the `[service]` prefix line), sends `queries` checks one at a time,
+/// each served by one counted `drain()`, sleeping `pace` between them; asserts that no check
+/// after the first allocates anything of ours, and returns the daemon for the caller to stop.
+fn serve_counted_checks(tag: &str, config: &str, queries: u64, pace: Duration) -> Daemon {
+    let prefix = format!("sentinel-test/noalloc-{tag}-{}", std::process::id());
+    let config = DaemonConfig::parse(&format!("[service]\nprefix = \"{prefix}\"\n{config}"), "test").unwrap();
     let (mut daemon, _wake) = Daemon::start(config, SignalFlags::default()).unwrap();
 
     type Ipc = ipc_threadsafe::Service;
@@ -134,7 +133,7 @@ fn serving_a_check_allocates_nothing_of_its_own() {
 
     let mut counts = Vec::new();
     let mut foreign = Vec::new();
-    for q in 0..12u64 {
+    for q in 0..queries {
         let mut request = check.loan_slice(b * h * a).unwrap();
         *request.user_header_mut() = CheckHeader {
             episode_id,
@@ -154,11 +153,38 @@ fn serving_a_check_allocates_nothing_of_its_own() {
         wait(&|| pending.has_response());
         let verdict = *pending.receive().unwrap().unwrap().payload();
         assert_eq!((verdict.error, verdict.query_index), (0, q));
+        assert_eq!(verdict.flags & sentinel_core::wire::verdict_flags::RECORDING_FAILED, 0, "query {q}");
         counts.push(allocations);
+        std::thread::sleep(pace);
     }
-    eprintln!("allocations per check inside iceoryx2: {foreign:?}");
+    eprintln!("{tag}: allocations per check inside iceoryx2: {foreign:?}");
     let first_ours = OURS.with(|o| o.borrow().first().cloned()).unwrap_or_default();
     // The first check may set up state for the new client; afterwards nothing of ours.
-    assert!(counts[1..].iter().all(|&n| n == 0), "our allocations per check: {counts:?}\n{first_ours}");
+    assert!(counts[1..].iter().all(|&n| n == 0), "{tag}: our allocations per check: {counts:?}\n{first_ours}");
+    daemon
+}
+
+#[test]
+fn serving_a_check_allocates_nothing_of_its_own() {
+    let config = "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n";
+    serve_counted_checks("plain", config, 12, Duration::ZERO).shutdown();
+}
+
+#[test]
+fn serving_a_recorded_check_allocates_nothing_of_its_own() {
+    let rec = tempfile::tempdir().unwrap();
+    // 256 KiB: 32 KiB of queries per block, 3 queries of B = 64, h = 16, |A| = 2 each, so the
+    // 24 checks hand 7 full blocks to the writer.
+    let config = format!(
+        "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"{}\"\nbuffer_bytes = 262144\n",
+        rec.path().display()
+    );
+    // Paced like a policy: the writer hands blocks back between checks.
+    let mut daemon = serve_counted_checks("recorded", &config, 24, Duration::from_millis(5));
     daemon.shutdown();
+    let task = rec.path().join("noalloc");
+    let dirs: Vec<_> = std::fs::read_dir(&task).unwrap().flatten().map(|e| e.path()).collect();
+    assert_eq!(dirs.len(), 1, "{dirs:?}");
+    let episode = sentinel_core::episode::Episode::load(&dirs[0]).unwrap();
+    assert_eq!(episode.queries, 24);
 }

@@ -7,6 +7,13 @@
 //!   rank exceeds `M` (too few episodes) the threshold is `+inf`: no alarm is possible.
 //! - [`QuantileRule::Reference`] (the authors' code): numpy's default linear-interpolated
 //!   quantile at `1 - delta`; alarm when the score is `>=` the threshold.
+//!
+//! The calibration file ([`CALIBRATION_FORMAT`], TOML) checks itself: it ends with an `[end]`
+//! table whose `crc32` is the CRC-32 (IEEE, as `zlib.crc32`) of every byte before the `[end]`
+//! line, and it is only accepted when that matches, every threshold is finite and `>= 0`, and
+//! every alarm detector of its `[stac]` settings has one. A file cut anywhere, half-written,
+//! edited by hand or from the older unchecked format is refused with a message saying so; a
+//! calibration that could never raise an alarm (an infinite threshold) cannot be written.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -20,7 +27,13 @@ use crate::score::Detector;
 use crate::task::TaskStac;
 
 /// The `format` string of calibration files.
-pub const CALIBRATION_FORMAT: &str = "sentinel.calibration.v1";
+pub const CALIBRATION_FORMAT: &str = "sentinel.calibration.v2";
+
+/// The older format without the end marker: refused (it cannot be checked for completeness).
+pub const CALIBRATION_FORMAT_V1: &str = "sentinel.calibration.v1";
+
+/// The line that starts the closing `[end]` table of a calibration file.
+const END_LINE: &str = "[end]\n";
 
 /// How the threshold is taken from the terminal scores.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -176,7 +189,8 @@ pub fn reference_quantile(scores: &[f64], q: f64) -> f64 {
     if t >= 0.5 { b - diff * (1.0 - t) } else { a + diff * t }
 }
 
-/// A calibration file (TOML) written by `sentinel calibrate`.
+/// A calibration file (TOML) written by `sentinel calibrate`, without its `[end]` table (which
+/// [`CalibrationFile::to_toml`] adds and [`CalibrationFile::from_toml`] checks).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationFile {
@@ -198,8 +212,23 @@ pub struct CalibrationFile {
     pub seed: Option<u64>,
     /// The STAC settings the scores were computed with.
     pub stac: TaskStac,
-    /// Threshold per detector name (`inf` when too few episodes for the conformal rank).
+    /// Threshold per detector name: finite and `>= 0`, one for every alarm detector of `stac`.
     pub thresholds: BTreeMap<String, f64>,
+}
+
+/// The text from the `[end]` line on: that table and nothing else.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EndDoc {
+    end: EndTable,
+}
+
+/// The closing table of a calibration file.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EndTable {
+    /// CRC-32 of every byte before the `[end]` line, 8 lowercase hex digits.
+    crc32: String,
 }
 
 /// Why a calibration could not be computed, read or written.
@@ -208,33 +237,148 @@ pub enum CalibrationError {
     /// The file cannot be read or written.
     #[error("{}: {source}", path.display())]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The cause.
         #[source]
         source: std::io::Error,
     },
     /// Not valid TOML, an unknown key, or a value of the wrong type.
     #[error("{source_name}: {message}")]
-    Toml { source_name: String, message: String },
+    Toml {
+        /// The file (or what the text is).
+        source_name: String,
+        /// The parser's message.
+        message: String,
+    },
     /// A key with an invalid value.
     #[error("{source_name}: key `{key}`: {problem}")]
-    Invalid { source_name: String, key: String, problem: String },
+    Invalid {
+        /// The file (or what the text is).
+        source_name: String,
+        /// The key.
+        key: String,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// The file is cut short, still being written, corrupted or edited: its `[end]` table is
+    /// missing or its checksum does not match.
+    #[error(
+        "{source_name}: {problem}: the file is incomplete (truncated, or still being written), corrupted or \
+         edited; it is not used (re-run `sentinel calibrate` to write a complete one)"
+    )]
+    Incomplete {
+        /// The file.
+        source_name: String,
+        /// What was found.
+        problem: String,
+    },
+    /// A file of an older format that cannot be checked for completeness.
+    #[error(
+        "{source_name}: format {found:?} is no longer read (it carries no end marker or checksum, so a \
+         truncated copy cannot be told from a complete one); re-run `sentinel calibrate` on the episodes to \
+         write format {CALIBRATION_FORMAT:?}"
+    )]
+    OldFormat {
+        /// The file.
+        source_name: String,
+        /// Its `format`.
+        found: String,
+    },
     /// No successful episode to calibrate on.
     #[error("no successful episodes to calibrate on")]
     NoEpisodes,
 }
 
+/// CRC-32 (IEEE 802.3, reflected, as zlib's `crc32`) of `bytes`. Calibration files are small:
+/// a bitwise loop is enough.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+        }
+    }
+    !crc
+}
+
+/// `body` (the TOML of a calibration without its end) followed by the `[end]` table sealing it.
+pub fn seal(body: &str) -> String {
+    let mut text = body.to_owned();
+    if !text.ends_with('\n') {
+        text.push('\n');
+    }
+    text.push('\n');
+    let crc = crc32(text.as_bytes());
+    text.push_str(END_LINE);
+    text.push_str(&format!("crc32 = \"{crc:08x}\"\n"));
+    text
+}
+
+/// Splits `text` at its `[end]` line: the sealed body and the end table's text.
+fn split_end(text: &str) -> Option<(&str, &str)> {
+    let at = if text.starts_with(END_LINE) { 0 } else { text.rfind(&format!("\n{END_LINE}"))? + 1 };
+    Some((&text[..at], &text[at..]))
+}
+
 impl CalibrationFile {
-    /// Reads and validates a calibration file.
+    /// Reads and checks a calibration file (see [`CalibrationFile::from_toml`]).
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
         let text =
             fs::read_to_string(path).map_err(|source| CalibrationError::Io { path: path.to_path_buf(), source })?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
-    /// Parses and validates TOML text; `source_name` names it in errors.
+    /// Parses and checks the text of a calibration file; `source_name` names it in errors.
+    /// Refused, in this order: not TOML; an older or unknown `format`; no `[end]` table or a
+    /// `crc32` that does not match the bytes before it (cut, half-written, corrupted, edited);
+    /// an unknown key or a wrong type; an invalid value ([`CalibrationFile::validate`]).
     pub fn from_toml(text: &str, source_name: &str) -> Result<Self, CalibrationError> {
-        let file: CalibrationFile = toml::from_str(text)
-            .map_err(|e| CalibrationError::Toml { source_name: source_name.into(), message: e.to_string() })?;
+        let toml_err =
+            |e: toml::de::Error| CalibrationError::Toml { source_name: source_name.into(), message: e.to_string() };
+        let incomplete = |problem: String| CalibrationError::Incomplete { source_name: source_name.into(), problem };
+        let (body, end) = match split_end(text) {
+            Some((body, end)) => (body, Some(end)),
+            None => (text, None),
+        };
+        // The format first, so an old file is told apart from a cut one.
+        let table: toml::Table = toml::from_str(body).map_err(|e| match end {
+            Some(_) => toml_err(e),
+            None => incomplete(format!("not complete TOML and no [end] table ({})", e.message())),
+        })?;
+        match table.get("format").and_then(toml::Value::as_str) {
+            Some(CALIBRATION_FORMAT) => {}
+            Some(CALIBRATION_FORMAT_V1) => {
+                return Err(CalibrationError::OldFormat {
+                    source_name: source_name.into(),
+                    found: CALIBRATION_FORMAT_V1.into(),
+                });
+            }
+            Some(other) => {
+                return Err(CalibrationError::Invalid {
+                    source_name: source_name.into(),
+                    key: "format".into(),
+                    problem: format!("unknown format {other:?}, expected {CALIBRATION_FORMAT:?}"),
+                });
+            }
+            None if end.is_none() => return Err(incomplete("no `format` key and no [end] table".into())),
+            None => {
+                return Err(CalibrationError::Invalid {
+                    source_name: source_name.into(),
+                    key: "format".into(),
+                    problem: format!("missing, expected {CALIBRATION_FORMAT:?}"),
+                });
+            }
+        }
+        let Some(end) = end else { return Err(incomplete("no [end] table".into())) };
+        let EndDoc { end } =
+            toml::from_str(end).map_err(|e| incomplete(format!("unreadable [end] table ({})", e.message())))?;
+        let want = format!("{:08x}", crc32(body.as_bytes()));
+        if end.crc32 != want {
+            return Err(incomplete(format!("[end] crc32 {:?} does not match the content ({want:?})", end.crc32)));
+        }
+        let file: CalibrationFile = toml::from_str(body).map_err(toml_err)?;
         file.validate().map_err(|(key, problem)| CalibrationError::Invalid {
             source_name: source_name.into(),
             key,
@@ -243,7 +387,9 @@ impl CalibrationFile {
         Ok(file)
     }
 
-    /// Checks every value; the error is `(key, problem)`.
+    /// Checks every value; the error is `(key, problem)`. Thresholds must be finite and `>= 0`
+    /// (an infinite one could never raise the alarm), and every alarm detector of `stac` (but
+    /// `vlm`, the VLM monitor's own) must have one.
     pub fn validate(&self) -> Result<(), (String, String)> {
         if self.format != CALIBRATION_FORMAT {
             return Err((
@@ -251,20 +397,46 @@ impl CalibrationFile {
                 format!("unknown format {:?}, expected {CALIBRATION_FORMAT:?}", self.format),
             ));
         }
+        if self.task.is_empty() {
+            return Err(("task".into(), "must not be empty".into()));
+        }
         if !(self.delta > 0.0 && self.delta < 1.0) {
             return Err(("delta".into(), format!("{} is not in (0, 1)", self.delta)));
+        }
+        if self.episodes == 0 {
+            return Err(("episodes".into(), "must be at least 1".into()));
         }
         if self.samples == Some(0) {
             return Err(("samples".into(), "must be at least 1".into()));
         }
         self.stac.validate_alarm()?;
+        if self.thresholds.is_empty() {
+            return Err(("thresholds".into(), "no detector is calibrated".into()));
+        }
         for (name, value) in &self.thresholds {
             if name.parse::<Detector>().is_err() && name != crate::task::VLM_ALARM {
                 return Err((format!("thresholds.{name}"), "unknown detector".into()));
             }
-            if value.is_nan() {
-                return Err((format!("thresholds.{name}"), "threshold is not a number".into()));
+            if !value.is_finite() {
+                return Err((
+                    format!("thresholds.{name}"),
+                    format!("threshold {value} is not finite (no alarm could ever be raised)"),
+                ));
             }
+            if *value < 0.0 {
+                return Err((
+                    format!("thresholds.{name}"),
+                    format!("threshold {value} is negative (cumulative scores are >= 0)"),
+                ));
+            }
+        }
+        if let Some(missing) =
+            self.stac.alarm.iter().find(|d| *d != crate::task::VLM_ALARM && !self.thresholds.contains_key(*d))
+        {
+            return Err((
+                format!("thresholds.{missing}"),
+                "missing: it is one of the alarm detectors (stac.alarm)".into(),
+            ));
         }
         Ok(())
     }
@@ -279,19 +451,35 @@ impl CalibrationFile {
         self.threshold(detector).is_some_and(|t| self.quantile.alarm(score, t))
     }
 
-    /// The TOML text of this file.
+    /// The complete TOML text of this file, `[end]` table included (see [`seal`]).
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a calibration file always serialises")
+        seal(&toml::to_string(self).expect("a calibration file always serialises"))
     }
 
-    /// Writes the file (through a temporary sibling, then a rename).
+    /// Checks the values ([`CalibrationFile::validate`]), then writes the file atomically: to
+    /// a temporary sibling (`<name>.partial-<pid>`, which the daemon does not read), flushed to
+    /// disk, then renamed over `path`.
     pub fn save(&self, path: &Path) -> Result<(), CalibrationError> {
+        self.validate().map_err(|(key, problem)| CalibrationError::Invalid {
+            source_name: path.display().to_string(),
+            key,
+            problem,
+        })?;
         let io_err = |source| CalibrationError::Io { path: path.to_path_buf(), source };
         let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
         tmp_name.push(format!(".partial-{}", std::process::id()));
         let tmp = path.with_file_name(tmp_name);
-        fs::write(&tmp, self.to_toml()).map_err(io_err)?;
-        fs::rename(&tmp, path).map_err(io_err)
+        let written = (|| {
+            use std::io::Write;
+            let mut f = fs::File::create(&tmp)?;
+            f.write_all(self.to_toml().as_bytes())?;
+            f.sync_all()
+        })();
+        if let Err(e) = written.and_then(|()| fs::rename(&tmp, path)) {
+            let _ = fs::remove_file(&tmp);
+            return Err(io_err(e));
+        }
+        Ok(())
     }
 }
 
@@ -335,27 +523,97 @@ mod tests {
         assert!((reference_quantile(&s, 0.95) - 47.55).abs() < 1e-9);
     }
 
-    #[test]
-    fn file_round_trips_with_infinite_thresholds() {
-        let file = CalibrationFile {
+    fn sample_file() -> CalibrationFile {
+        CalibrationFile {
             format: CALIBRATION_FORMAT.into(),
             task: "pusht".into(),
             delta: 0.05,
             quantile: QuantileRule::Conformal,
-            episodes: 5,
+            episodes: 50,
             samples: None,
             seed: None,
             stac: TaskStac::default(),
-            thresholds: [("stac_mmd".to_string(), f64::INFINITY), ("temporal_min".to_string(), 1.5)]
-                .into_iter()
-                .collect(),
-        };
+            thresholds: [("stac_mmd".to_string(), 0.4364), ("temporal_min".to_string(), 1.5)].into_iter().collect(),
+        }
+    }
+
+    #[test]
+    fn crc32_is_zlibs() {
+        // zlib.crc32(b"123456789") = 0xcbf43926 (the CRC-32 check value); zlib.crc32(b"") = 0.
+        assert_eq!(crc32(b"123456789"), 0xcbf4_3926);
+        assert_eq!(crc32(b""), 0);
+    }
+
+    #[test]
+    fn file_round_trips_and_bad_values_name_the_key() {
+        let file = sample_file();
         let text = file.to_toml();
-        assert!(text.contains("inf"), "{text}");
+        assert!(text.ends_with("\"\n") && text.contains("\n[end]\ncrc32 = \""), "{text}");
         assert_eq!(CalibrationFile::from_toml(&text, "c.toml").unwrap(), file);
-        let bad = text.replace("delta = 0.05", "delta = 1.5");
-        assert!(CalibrationFile::from_toml(&bad, "c.toml").unwrap_err().to_string().contains("`delta`"));
-        let bad = text.replace("temporal_min", "temporal_max");
-        assert!(CalibrationFile::from_toml(&bad, "c.toml").unwrap_err().to_string().contains("temporal_max"));
+        let bad = |f: CalibrationFile, needle: &str| {
+            // Sealed properly, so the value check (not the checksum) refuses it.
+            let text = seal(&toml::to_string(&f).unwrap());
+            let e = CalibrationFile::from_toml(&text, "c.toml").unwrap_err().to_string();
+            assert!(e.contains(needle) && e.contains("c.toml"), "{needle}: {e}");
+            assert!(f.save(&std::env::temp_dir().join("never-written.toml")).is_err(), "{needle}: saved");
+        };
+        bad(CalibrationFile { delta: 1.5, ..sample_file() }, "`delta`");
+        for value in [f64::INFINITY, f64::NEG_INFINITY, f64::NAN] {
+            let mut f = sample_file();
+            f.thresholds.insert("stac_mmd".into(), value);
+            bad(f, "`thresholds.stac_mmd`: threshold");
+        }
+        let mut f = sample_file();
+        f.thresholds.insert("temporal_min".into(), -0.5);
+        bad(f, "negative");
+        let mut f = sample_file();
+        f.thresholds.remove("stac_mmd");
+        bad(f, "`thresholds.stac_mmd`: missing");
+        let mut f = sample_file();
+        f.thresholds.insert("temporal_max".into(), 1.0);
+        bad(f, "temporal_max");
+        bad(CalibrationFile { thresholds: BTreeMap::new(), ..sample_file() }, "`thresholds`");
+        bad(CalibrationFile { episodes: 0, ..sample_file() }, "`episodes`");
+    }
+
+    #[test]
+    fn no_cut_edited_or_old_file_is_accepted() {
+        let text = sample_file().to_toml();
+        // Cut at every byte (so at every line boundary too): never accepted (only the final
+        // newline may go: nothing of the content is lost then).
+        assert!(CalibrationFile::from_toml(&text[..text.len() - 1], "c.toml").is_ok());
+        for cut in 0..text.len() - 1 {
+            let e = CalibrationFile::from_toml(&text[..cut], "c.toml").unwrap_err();
+            assert!(
+                matches!(e, CalibrationError::Incomplete { .. }) || matches!(e, CalibrationError::Toml { .. }),
+                "cut at {cut}: {e}"
+            );
+        }
+        // Every line left out (a half-written copy, a lost line): refused.
+        let lines: Vec<&str> = text.split_inclusive('\n').collect();
+        for skip in 0..lines.len() {
+            let t: String = lines.iter().enumerate().filter(|(i, _)| *i != skip).map(|(_, l)| *l).collect();
+            assert!(CalibrationFile::from_toml(&t, "c.toml").is_err(), "line {skip} left out:\n{t}");
+        }
+        // An edit without re-sealing.
+        let e = CalibrationFile::from_toml(&text.replace("0.4364", "0.5"), "c.toml").unwrap_err().to_string();
+        assert!(e.contains("crc32") && e.contains("sentinel calibrate"), "{e}");
+        // Something after the end table.
+        assert!(CalibrationFile::from_toml(&format!("{text}extra = 1\n"), "c.toml").is_err());
+        // The old format, complete or not: refused, saying what to do.
+        let v1 = "format = \"sentinel.calibration.v1\"\ntask = \"pusht\"\ndelta = 0.05\nquantile = \"conformal\"\n\
+                  episodes = 50\n[stac]\nalarm = [\"stac_mmd\"]\n[thresholds]\nstac_mmd = 1.5\n";
+        let e = CalibrationFile::from_toml(v1, "old.toml").unwrap_err().to_string();
+        assert!(e.contains("sentinel.calibration.v1") && e.contains("re-run `sentinel calibrate`"), "{e}");
+    }
+
+    #[test]
+    fn save_is_atomic_and_leaves_no_partial() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cal.toml");
+        sample_file().save(&path).unwrap();
+        assert_eq!(CalibrationFile::load(&path).unwrap(), sample_file());
+        let names: Vec<_> = fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("cal.toml")]);
     }
 }

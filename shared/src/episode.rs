@@ -16,7 +16,6 @@ use std::fs;
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use npyz::WriterBuilder;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
@@ -467,7 +466,9 @@ fn fortran_to_c<T: Copy>(data: &[T], shape: &[u64]) -> Vec<T> {
     out
 }
 
+#[cfg(test)]
 fn write_npy<T: Element>(path: &Path, shape: &[u64], data: &[T]) -> Result<(), EpisodeError> {
+    use npyz::WriterBuilder;
     let io_err = |source| EpisodeError::Io { path: path.to_path_buf(), source };
     let file = fs::File::create(path).map_err(io_err)?;
     let mut out = BufWriter::new(file);
@@ -529,9 +530,7 @@ impl Episode {
                 format!("axis 3 is {} but episode.json has action_dim = {a}", s[3]),
             ));
         }
-        if s[0] == 0 {
-            return Err(shape_err(&path, s, expected, "no queries (Q = 0)"));
-        }
+        // Q = 0 is an episode ended before its first check: recorded, scored as empty.
         if s[1] == 0 {
             return Err(shape_err(&path, s, expected, "no samples per query (B = 0)"));
         }
@@ -654,8 +653,8 @@ impl Episode {
         let invalid = |field: &str, problem: String| EpisodeError::Invalid { field: field.into(), problem };
         self.meta.check().map_err(|e| invalid(&format!("meta.{}", e.field), e.problem))?;
         let chunk = self.chunk_len();
-        if self.queries == 0 || self.batch == 0 {
-            return Err(invalid("queries", format!("Q = {} and B = {} must both be >= 1", self.queries, self.batch)));
+        if self.batch == 0 {
+            return Err(invalid("batch", "B = 0: at least one sample per query".into()));
         }
         let want = self.queries * self.batch * chunk;
         if self.actions.len() != want {
@@ -687,8 +686,157 @@ impl Episode {
 
     /// Writes the episode to `dir`, which must not exist yet: everything goes into the sibling
     /// `<dir>.partial-<pid>` first, which is then renamed, so `dir` is either complete or absent.
+    /// The same path as the daemon's streamed recordings ([`EpisodeWriter`]).
     pub fn save_atomic(&self, dir: &Path) -> Result<(), EpisodeError> {
         self.validate()?;
+        let mut writer = EpisodeWriter::create(dir, self.meta.clone(), self.batch)?;
+        let result = writer
+            .append_queries(
+                self.queries,
+                &self.actions,
+                self.executed.as_deref(),
+                self.scalars.as_deref().unwrap_or(&[]),
+            )
+            .and_then(|()| match &self.frames {
+                Some(f) if !f.is_empty() => writer.append_frames(f.height, f.width, &f.pixels, &f.steps),
+                _ => Ok(()),
+            });
+        match result {
+            Ok(()) => writer.finish().map(|_| ()),
+            Err(e) => {
+                writer.abandon();
+                Err(e)
+            }
+        }
+    }
+}
+
+/// Bytes of every `.npy` header [`EpisodeWriter`] writes (magic, version, length and the
+/// dict padded with spaces): room for any shape, so the header is rewritten in place when the
+/// number of rows is known. A multiple of 64, as numpy aligns its own headers.
+pub const STREAM_HEADER_LEN: usize = 256;
+
+/// The `.npy` header of an array of `descr` (e.g. `<f4`) and `shape`, C order, padded to
+/// [`STREAM_HEADER_LEN`] bytes.
+fn npy_header(descr: &str, shape: &[u64]) -> Vec<u8> {
+    let dims = match shape {
+        [one] => format!("{one},"),
+        _ => shape.iter().map(u64::to_string).collect::<Vec<_>>().join(", "),
+    };
+    let dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({dims}), }}");
+    let mut out = Vec::with_capacity(STREAM_HEADER_LEN);
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&((STREAM_HEADER_LEN - 10) as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out.resize(STREAM_HEADER_LEN - 1, b' ');
+    out.push(b'\n');
+    debug_assert_eq!(out.len(), STREAM_HEADER_LEN, "shape {shape:?} fits the header");
+    out
+}
+
+/// Creates a recording directory (and its parents), `rwxr-x---` on Unix.
+fn create_private_dir(path: &Path, recursive: bool) -> io::Result<()> {
+    let mut builder = fs::DirBuilder::new();
+    builder.recursive(recursive);
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o750);
+    builder.create(path)
+}
+
+/// Creates a new recording file, `rw-r-----` on Unix.
+fn create_private_file(path: &Path) -> io::Result<fs::File> {
+    let mut options = fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o640);
+    options.open(path)
+}
+
+/// One `.npy` file written row by row: a placeholder header, the data as it comes, then the
+/// header rewritten with the final number of rows (axis 0).
+struct NpyStream {
+    path: PathBuf,
+    out: BufWriter<fs::File>,
+    descr: &'static str,
+    /// The shape after axis 0.
+    tail: Vec<u64>,
+    rows: u64,
+}
+
+impl NpyStream {
+    fn create(path: PathBuf, descr: &'static str, tail: Vec<u64>) -> Result<Self, EpisodeError> {
+        let file = create_private_file(&path).map_err(|source| EpisodeError::Io { path: path.clone(), source })?;
+        let mut stream = NpyStream { out: BufWriter::with_capacity(64 * 1024, file), path, descr, tail, rows: 0 };
+        let header = stream.header();
+        stream.write(&header)?;
+        Ok(stream)
+    }
+
+    fn header(&self) -> Vec<u8> {
+        let mut shape = Vec::with_capacity(1 + self.tail.len());
+        shape.push(self.rows);
+        shape.extend_from_slice(&self.tail);
+        npy_header(self.descr, &shape)
+    }
+
+    fn write(&mut self, bytes: &[u8]) -> Result<(), EpisodeError> {
+        self.out.write_all(bytes).map_err(|source| EpisodeError::Io { path: self.path.clone(), source })
+    }
+
+    /// Appends little-endian values (`N` bytes each) converted through a stack buffer.
+    fn write_le<T: Copy, const N: usize>(&mut self, data: &[T], le: impl Fn(T) -> [u8; N]) -> Result<(), EpisodeError> {
+        let mut buf = [0u8; 8192];
+        for part in data.chunks(buf.len() / N) {
+            for (dst, &v) in buf.chunks_exact_mut(N).zip(part) {
+                dst.copy_from_slice(&le(v));
+            }
+            let len = part.len() * N;
+            self.out.write_all(&buf[..len]).map_err(|source| EpisodeError::Io { path: self.path.clone(), source })?;
+        }
+        Ok(())
+    }
+
+    /// Flushes, rewrites the header with the final row count and syncs the file.
+    fn finish(mut self) -> Result<(), EpisodeError> {
+        use std::io::{Seek, SeekFrom};
+        let header = self.header();
+        let io_err = |source| EpisodeError::Io { path: self.path.clone(), source };
+        self.out.flush().map_err(io_err)?;
+        let file = self.out.get_mut();
+        file.seek(SeekFrom::Start(0)).map_err(io_err)?;
+        file.write_all(&header).map_err(io_err)?;
+        file.sync_all().map_err(io_err)
+    }
+}
+
+/// Streams an episode to disk as it happens, in the `sentinel.episode.v1` format: every array
+/// is appended as queries and frames come, into `<dir>.partial-<pid>`; [`EpisodeWriter::finish`]
+/// fixes the `.npy` headers, writes `episode.json` last, syncs and renames the directory to
+/// `dir`. Memory use does not grow with the episode. Files are `rw-r-----`, directories
+/// `rwxr-x---` (Unix). `executed.npy` is kept only when every query carried an executed chunk.
+pub struct EpisodeWriter {
+    dir: PathBuf,
+    partial: PathBuf,
+    meta: EpisodeMeta,
+    batch: usize,
+    queries: usize,
+    actions: NpyStream,
+    /// `None` once a query came without an executed chunk.
+    executed: Option<NpyStream>,
+    scalars: Option<NpyStream>,
+    /// Frames (pixels, steps) and their size, from the first frame on.
+    frames: Option<(NpyStream, NpyStream, usize, usize)>,
+    bytes: u64,
+}
+
+impl EpisodeWriter {
+    /// Starts an episode of `meta`'s shape with `batch` samples per query, to be saved as
+    /// `dir` (which must not exist); creates `<dir>.partial-<pid>` and the array files.
+    pub fn create(dir: &Path, meta: EpisodeMeta, batch: usize) -> Result<EpisodeWriter, EpisodeError> {
+        meta.check().map_err(|e| EpisodeError::Invalid { field: format!("meta.{}", e.field), problem: e.problem })?;
+        if batch == 0 {
+            return Err(EpisodeError::Invalid { field: "batch".into(), problem: "B = 0".into() });
+        }
         if dir.exists() {
             return Err(EpisodeError::Exists { path: dir.to_path_buf() });
         }
@@ -704,40 +852,203 @@ impl Episode {
             fs::remove_dir_all(&partial).map_err(|source| EpisodeError::Io { path: partial.clone(), source })?;
         }
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
-            fs::create_dir_all(parent).map_err(|source| EpisodeError::Io { path: parent.to_path_buf(), source })?;
+            create_private_dir(parent, true)
+                .map_err(|source| EpisodeError::Io { path: parent.to_path_buf(), source })?;
         }
-        fs::create_dir(&partial).map_err(|source| EpisodeError::Io { path: partial.clone(), source })?;
-        let result = self.write_files(&partial).and_then(|()| {
-            fs::rename(&partial, dir).map_err(|source| EpisodeError::Io { path: dir.to_path_buf(), source })
-        });
+        create_private_dir(&partial, false).map_err(|source| EpisodeError::Io { path: partial.clone(), source })?;
+        let streams = (|| {
+            let (b, h, a) = (batch as u64, meta.h as u64, meta.action_dim as u64);
+            let actions = NpyStream::create(partial.join(ACTIONS_FILE), "<f4", vec![b, h, a])?;
+            let executed = Some(NpyStream::create(partial.join(EXECUTED_FILE), "<f4", vec![h, a])?);
+            let scalars = match meta.scalars.len() {
+                0 => None,
+                n => Some(NpyStream::create(partial.join(SCALARS_FILE), "<f4", vec![n as u64])?),
+            };
+            Ok((actions, executed, scalars))
+        })();
+        let (actions, executed, scalars) = match streams {
+            Ok(s) => s,
+            Err(e) => {
+                let _ = fs::remove_dir_all(&partial);
+                return Err(e);
+            }
+        };
+        let bytes = (STREAM_HEADER_LEN * (2 + scalars.is_some() as usize)) as u64;
+        Ok(EpisodeWriter {
+            dir: dir.to_path_buf(),
+            partial,
+            meta,
+            batch,
+            queries: 0,
+            actions,
+            executed,
+            scalars,
+            frames: None,
+            bytes,
+        })
+    }
+
+    /// Appends `n` queries: `actions` holds `n x B x h x A` floats, `executed` `n x h x A`
+    /// (`None` when any of the `n` lacked its executed chunk: `executed.npy` is then dropped),
+    /// `scalars` `n x S`.
+    pub fn append_queries(
+        &mut self,
+        n: usize,
+        actions: &[f32],
+        executed: Option<&[f32]>,
+        scalars: &[f32],
+    ) -> Result<(), EpisodeError> {
+        let chunk = self.meta.h * self.meta.action_dim;
+        let ns = self.meta.scalars.len();
+        let invalid = |field: &str, problem: String| Err(EpisodeError::Invalid { field: field.into(), problem });
+        if actions.len() != n * self.batch * chunk {
+            return invalid(
+                "actions",
+                format!("{} floats for {n} queries of B x h x A = {}", actions.len(), self.batch * chunk),
+            );
+        }
+        if let Some(e) = executed
+            && e.len() != n * chunk
+        {
+            return invalid("executed", format!("{} floats for {n} queries of h x A = {chunk}", e.len()));
+        }
+        if scalars.len() != n * ns {
+            return invalid("scalars", format!("{} floats for {n} queries of S = {ns}", scalars.len()));
+        }
+        self.actions.write_le(actions, f32::to_le_bytes)?;
+        self.actions.rows += n as u64;
+        match (executed, self.executed.as_mut()) {
+            (Some(e), Some(stream)) => {
+                stream.write_le(e, f32::to_le_bytes)?;
+                stream.rows += n as u64;
+            }
+            (None, Some(_)) if n > 0 => self.executed = None, // its file is removed at finish
+            _ => {}
+        }
+        if let Some(stream) = self.scalars.as_mut() {
+            stream.write_le(scalars, f32::to_le_bytes)?;
+            stream.rows += n as u64;
+        }
+        self.queries += n;
+        self.bytes += 4 * (actions.len() + executed.map_or(0, <[f32]>::len) + scalars.len()) as u64;
+        Ok(())
+    }
+
+    /// Appends RGB frames of `height x width` (`pixels` holds `steps.len()` of them); every
+    /// frame of an episode has the size of its first.
+    pub fn append_frames(
+        &mut self,
+        height: usize,
+        width: usize,
+        pixels: &[u8],
+        steps: &[i64],
+    ) -> Result<(), EpisodeError> {
+        let invalid = |problem: String| Err(EpisodeError::Invalid { field: "frames".into(), problem });
+        if pixels.len() != steps.len() * height * width * 3 {
+            return invalid(format!("{} bytes for {} frames of {height} x {width} x 3", pixels.len(), steps.len()));
+        }
+        if steps.is_empty() {
+            return Ok(());
+        }
+        if self.frames.is_none() {
+            let px = NpyStream::create(self.partial.join(FRAMES_FILE), "|u1", vec![height as u64, width as u64, 3])?;
+            let st = NpyStream::create(self.partial.join(FRAME_STEPS_FILE), "<i8", vec![])?;
+            self.bytes += 2 * STREAM_HEADER_LEN as u64;
+            self.frames = Some((px, st, height, width));
+        }
+        let (px, st, h, w) = self.frames.as_mut().expect("just created");
+        if (*h, *w) != (height, width) {
+            return invalid(format!("{height} x {width}, but the episode's frames are {h} x {w}"));
+        }
+        px.write(pixels)?;
+        px.rows += steps.len() as u64;
+        st.write_le(steps, i64::to_le_bytes)?;
+        st.rows += steps.len() as u64;
+        self.bytes += (pixels.len() + 8 * steps.len()) as u64;
+        Ok(())
+    }
+
+    /// The metadata `episode.json` will hold (set the label before [`EpisodeWriter::finish`]).
+    pub fn meta_mut(&mut self) -> &mut EpisodeMeta {
+        &mut self.meta
+    }
+
+    /// The metadata `episode.json` will hold.
+    pub fn meta(&self) -> &EpisodeMeta {
+        &self.meta
+    }
+
+    /// Queries appended so far.
+    pub fn queries(&self) -> usize {
+        self.queries
+    }
+
+    /// Bytes written so far (headers included; `episode.json` is added by `finish`).
+    pub fn bytes_written(&self) -> u64 {
+        self.bytes
+    }
+
+    /// The directory being written.
+    pub fn partial_dir(&self) -> &Path {
+        &self.partial
+    }
+
+    /// The directory the episode is renamed to.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Completes the episode: final headers, `episode.json` (last), sync, rename to `dir`.
+    /// Returns the bytes the episode holds. On error the partial directory is removed.
+    pub fn finish(self) -> Result<u64, EpisodeError> {
+        let partial = self.partial.clone();
+        let result = self.finish_inner();
         if result.is_err() {
             let _ = fs::remove_dir_all(&partial);
         }
         result
     }
 
-    fn write_files(&self, dir: &Path) -> Result<(), EpisodeError> {
-        let (q, b, h, a) = (self.queries as u64, self.batch as u64, self.meta.h as u64, self.meta.action_dim as u64);
-        write_npy(&dir.join(ACTIONS_FILE), &[q, b, h, a], &self.actions)?;
-        if let Some(e) = &self.executed {
-            write_npy(&dir.join(EXECUTED_FILE), &[q, h, a], e)?;
+    fn finish_inner(self) -> Result<u64, EpisodeError> {
+        let EpisodeWriter { dir, partial, meta, actions, executed, scalars, frames, mut bytes, queries, .. } = self;
+        actions.finish()?;
+        match executed {
+            Some(stream) if queries > 0 => stream.finish()?,
+            _ => {
+                // A query lacked its executed chunk (or there was none): no executed.npy.
+                let path = partial.join(EXECUTED_FILE);
+                let removed = fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+                fs::remove_file(&path).map_err(|source| EpisodeError::Io { path: path.clone(), source })?;
+                bytes = bytes.saturating_sub(removed);
+            }
         }
-        if let Some(s) = &self.scalars {
-            write_npy(&dir.join(SCALARS_FILE), &[q, self.meta.scalars.len() as u64], s)?;
+        if let Some(stream) = scalars {
+            stream.finish()?;
         }
-        if let Some(f) = &self.frames {
-            write_npy(&dir.join(FRAMES_FILE), &[f.len() as u64, f.height as u64, f.width as u64, 3], &f.pixels)?;
-            write_npy(&dir.join(FRAME_STEPS_FILE), &[f.len() as u64], &f.steps)?;
+        if let Some((px, st, _, _)) = frames {
+            px.finish()?;
+            st.finish()?;
         }
         // The metadata goes last: a directory with episode.json has all its arrays.
-        let path = dir.join(META_FILE);
-        let text = serde_json::to_string_pretty(&self.meta)
+        let path = partial.join(META_FILE);
+        let mut text = serde_json::to_string_pretty(&meta)
             .map_err(|e| EpisodeError::Json { path: path.clone(), message: e.to_string() })?;
+        text.push('\n');
         let io_err = |source| EpisodeError::Io { path: path.clone(), source };
-        let mut file = fs::File::create(&path).map_err(io_err)?;
+        let mut file = create_private_file(&path).map_err(io_err)?;
         file.write_all(text.as_bytes()).map_err(io_err)?;
-        file.write_all(b"\n").map_err(io_err)?;
-        file.sync_all().map_err(io_err)
+        file.sync_all().map_err(io_err)?;
+        bytes += text.len() as u64;
+        if dir.exists() {
+            return Err(EpisodeError::Exists { path: dir });
+        }
+        fs::rename(&partial, &dir).map_err(|source| EpisodeError::Io { path: dir.clone(), source })?;
+        Ok(bytes)
+    }
+
+    /// Gives the episode up: removes the partial directory.
+    pub fn abandon(self) {
+        let _ = fs::remove_dir_all(&self.partial);
     }
 }
 
@@ -779,6 +1090,65 @@ mod tests {
         // No partial directory is left behind, and an existing episode is never replaced.
         assert_eq!(fs::read_dir(tmp.path()).unwrap().count(), 1);
         assert!(matches!(ep.save_atomic(&dir), Err(EpisodeError::Exists { .. })));
+    }
+
+    #[test]
+    fn streamed_episode_reads_back_like_a_saved_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ep = sample_episode();
+        let dir = tmp.path().join("task").join("streamed");
+        let mut w = EpisodeWriter::create(&dir, ep.meta.clone(), ep.batch).unwrap();
+        assert!(w.partial_dir().exists() && !dir.exists());
+        let (chunk, per_query) = (ep.chunk_len(), ep.batch * ep.chunk_len());
+        for q in 0..ep.queries {
+            let executed = ep.executed.as_ref().unwrap();
+            w.append_queries(
+                1,
+                &ep.actions[q * per_query..(q + 1) * per_query],
+                Some(&executed[q * chunk..(q + 1) * chunk]),
+                &ep.scalars.as_ref().unwrap()[q..q + 1],
+            )
+            .unwrap();
+        }
+        let f = ep.frames.as_ref().unwrap();
+        w.append_frames(2, 1, &f.pixels[..6], &f.steps[..1]).unwrap();
+        w.append_frames(2, 1, &f.pixels[6..], &f.steps[1..]).unwrap();
+        assert!(w.append_frames(1, 2, &f.pixels[..6], &f.steps[..1]).is_err(), "another frame size");
+        let bytes = w.finish().unwrap();
+        assert_eq!(Episode::load(&dir).unwrap(), ep);
+        let on_disk: u64 = fs::read_dir(&dir).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
+        assert_eq!(bytes, on_disk);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = |p: &Path| fs::metadata(p).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode(&dir) & 0o027, 0, "no group write, nothing for others");
+            assert_eq!(mode(&dir.join(ACTIONS_FILE)) & 0o137, 0, "not executable, no group write, nothing for others");
+        }
+    }
+
+    #[test]
+    fn episode_without_queries_or_executed_chunks() {
+        let tmp = tempfile::tempdir().unwrap();
+        let meta = EpisodeMeta::new("pusht", 4, 2, 3, 10.0);
+        // Ended before its first check: Q = 0, still an episode.
+        let dir = tmp.path().join("empty");
+        EpisodeWriter::create(&dir, meta.clone(), 8).unwrap().finish().unwrap();
+        let back = Episode::load(&dir).unwrap();
+        assert_eq!((back.queries, back.batch, back.executed.is_none()), (0, 8, true));
+        // One query without its executed chunk: no executed.npy at all.
+        let dir = tmp.path().join("partly");
+        let mut w = EpisodeWriter::create(&dir, meta, 2).unwrap();
+        w.append_queries(1, &[0.5; 24], Some(&[0.0; 12]), &[]).unwrap();
+        w.append_queries(1, &[0.25; 24], None, &[]).unwrap();
+        w.finish().unwrap();
+        let back = Episode::load(&dir).unwrap();
+        assert_eq!((back.queries, back.executed.is_none()), (2, true));
+        assert!(!dir.join(EXECUTED_FILE).exists());
+        // An abandoned writer leaves nothing.
+        let w = EpisodeWriter::create(&tmp.path().join("gone"), EpisodeMeta::new("t", 4, 2, 3, 10.0), 2).unwrap();
+        w.abandon();
+        assert_eq!(fs::read_dir(tmp.path()).unwrap().count(), 2);
     }
 
     #[test]

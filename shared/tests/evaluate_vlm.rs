@@ -58,8 +58,10 @@ fn evaluate_prints_vlm_and_sentinel_rows() {
     let calibration = tmp.path().join("toy.toml");
     std::fs::write(
         &calibration,
-        "format = \"sentinel.calibration.v1\"\ntask = \"toy\"\ndelta = 0.05\nquantile = \"conformal\"\nepisodes = 10\n\
+        sentinel_core::calibration::seal(
+        "format = \"sentinel.calibration.v2\"\ntask = \"toy\"\ndelta = 0.05\nquantile = \"conformal\"\nepisodes = 10\n\
          [stac]\nmmd_gamma = 1.0\nkde_bandwidth = 1.0\nalarm = [\"stac_mmd\"]\n[thresholds]\nstac_mmd = 0.5\n",
+        ),
     )
     .unwrap();
     let run = |json: bool| {
@@ -105,8 +107,10 @@ fn evaluate_without_vlm_answers_has_no_vlm_rows() {
     let calibration = tmp.path().join("toy.toml");
     std::fs::write(
         &calibration,
-        "format = \"sentinel.calibration.v1\"\ntask = \"toy\"\ndelta = 0.05\nquantile = \"conformal\"\nepisodes = 10\n\
+        sentinel_core::calibration::seal(
+        "format = \"sentinel.calibration.v2\"\ntask = \"toy\"\ndelta = 0.05\nquantile = \"conformal\"\nepisodes = 10\n\
          [stac]\nmmd_gamma = 1.0\nkde_bandwidth = 1.0\n[thresholds]\nstac_mmd = 0.5\n",
+        ),
     )
     .unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_sentinel"))

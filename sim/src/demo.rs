@@ -129,9 +129,15 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     eprintln!();
     println!("  {} of {cal_runs} succeeded ({:.0}s)", cal_dirs.len(), t0.elapsed().as_secs_f64());
     let stac = evaluation::task_stac();
-    if cal_dirs.is_empty() {
-        println!(
-            "WARNING: no calibration rollout succeeded in {cal_runs} tries: every threshold is infinite, no detector can alarm"
+    // A calibration file holds finite thresholds only: too few successes for delta is an error
+    // here, not a calibration that can never alarm.
+    let needed = min_episodes(cfg.delta);
+    if cal_dirs.len() < needed {
+        bail!(
+            "{} successful calibration rollouts are too few for delta = {} (conformal thresholds need M >= {needed}): \
+             raise --calibration or --delta",
+            cal_dirs.len(),
+            cfg.delta
         );
     }
     let cal_scored = evaluation::score(&cal_dirs, &stac)?;

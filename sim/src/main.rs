@@ -53,6 +53,10 @@ enum Command {
         /// Samples per query B.
         #[arg(long, default_value_t = 64)]
         batch: usize,
+        /// Conformal false-alarm level delta; M must be at least the smallest M at which
+        /// delta gives finite thresholds (19 at 0.05).
+        #[arg(long, default_value_t = 0.05)]
+        delta: f64,
         /// The daemon's VLM monitor configuration (docs/vlm.md): adds the vlm and combined
         /// sentinel rows.
         #[arg(long, value_name = "FILE")]
@@ -130,11 +134,12 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Demo { quick, json, out, weights, calibration, test, batch, vlm } => {
+        Command::Demo { quick, json, out, weights, calibration, test, batch, delta, vlm } => {
             let mut cfg = demo::DemoConfig::new(quick, weights, out, json);
             cfg.calibration = calibration.unwrap_or(cfg.calibration);
             cfg.test = test.unwrap_or(cfg.test);
             cfg.batch = batch;
+            cfg.delta = delta;
             cfg.vlm = vlm;
             demo::run(&cfg)?;
         }

@@ -18,7 +18,7 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     let config = format!("{}[task]\nschedule = {{ fractions = [0.25] }}\nmax_frames = 8\n", provider.provider_toml());
     std::fs::write(&vlm_config, config).unwrap();
     let output = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"))
-        .args(["demo", "--calibration", "2", "--test", "1", "--batch", "16", "--out"])
+        .args(["demo", "--calibration", "2", "--delta", "0.5", "--test", "1", "--batch", "16", "--out"])
         .arg(out.path())
         .arg("--json")
         .arg(&json_path)

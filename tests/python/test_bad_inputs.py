@@ -2,6 +2,8 @@
 still processed and the failures are listed."""
 
 import json
+import re
+import zlib
 
 import numpy as np
 import pytest
@@ -132,7 +134,8 @@ def test_batch_keeps_going_and_lists_failures(tmp_path):
     corrupt_actions_nan(bad2)
     (root / "partial.partial-123").mkdir()  # an episode being written: skipped
     out = tmp_path / "cal.toml"
-    res = run("calibrate", root, tmp_path / "nope", "--out", out, check=False)
+    # delta 0.5: 3 episodes are enough for the conformal rank (2).
+    res = run("calibrate", root, tmp_path / "nope", "--delta", "0.5", "--out", out, check=False)
     assert res.returncode == 0, res.stderr
     assert "on 3 successful" in res.stdout
     assert "3 input(s) could not be processed" in res.stderr
@@ -140,7 +143,7 @@ def test_batch_keeps_going_and_lists_failures(tmp_path):
         assert needle in res.stderr, needle
     assert "partial" not in res.stderr
     # --strict turns any failure into a non-zero exit; nothing processable is always one.
-    assert run("calibrate", root, "--out", out, "--strict", check=False).returncode != 0
+    assert run("calibrate", root, "--delta", "0.5", "--out", out, "--strict", check=False).returncode != 0
     res = run("calibrate", bad1, bad2, "--out", tmp_path / "x.toml", check=False)
     assert res.returncode != 0 and "no successful episode" in res.stderr
     # evaluate lists failures in its JSON too.
@@ -151,17 +154,49 @@ def test_batch_keeps_going_and_lists_failures(tmp_path):
     assert any("bad-nan" in f["path"] and "actions.npy" in f["error"] for f in ev["failed"])
 
 
+def seal(body):
+    """A calibration file's text: `body` and its `[end]` table (docs/offline-tools.md)."""
+    body = body if body.endswith("\n") else body + "\n"
+    body += "\n"
+    return body + f'[end]\ncrc32 = "{zlib.crc32(body.encode()):08x}"\n'
+
+
 def test_bad_calibration_file_names_the_key(tmp_path):
     ep = good(tmp_path / "ep")
     out = tmp_path / "cal.toml"
-    run("calibrate", ep, "--out", out)
+    run("calibrate", ep, "--delta", "0.5", "--out", out)  # 1 episode: conformal rank 1 at delta 0.5
     text = out.read_text()
-    out.write_text(text.replace("delta = 0.05", "delta = 5.0"))
+    assert text.startswith('format = "sentinel.calibration.v2"') and "\n[end]\ncrc32 = " in text
+    body = text[: text.index("[end]\n")].rstrip("\n")
+    assert seal(body) == text, "the seal is zlib.crc32 of everything before [end]"
+    assert run("evaluate", "--calibration", out, ep).returncode == 0
+    # Values: refused with the key named (sealed, so the checksum passes).
+    for edit, needle in [
+        (("delta = 0.5", "delta = 5.0"), "`delta`"),
+        (("[thresholds]", "[thresholds]\nstac_mdd = 1.0"), "stac_mdd"),
+        (("stac_mmd = ", "stac_mmd = -"), "negative"),
+    ]:
+        out.write_text(seal(body.replace(*edit)))
+        res = run("evaluate", "--calibration", out, ep, check=False)
+        assert res.returncode != 0 and needle in res.stderr and "cal.toml" in res.stderr, (needle, res.stderr)
+    out.write_text(seal(re.sub(r"stac_mmd = .*", "stac_mmd = inf", body)))
     res = run("evaluate", "--calibration", out, ep, check=False)
-    assert res.returncode != 0 and "`delta`" in res.stderr and "cal.toml" in res.stderr
-    out.write_text(text.replace("[thresholds]", "[thresholds]\nstac_mdd = 1.0"))
+    assert res.returncode != 0 and "not finite" in res.stderr, res.stderr
+    out.write_text(seal(re.sub(r"\nstac_mmd = .*", "", body)))
     res = run("evaluate", "--calibration", out, ep, check=False)
-    assert res.returncode != 0 and "stac_mdd" in res.stderr
+    assert res.returncode != 0 and "`thresholds.stac_mmd`: missing" in res.stderr, res.stderr
+    # Edited without re-sealing, cut at every line boundary, or of the old format: refused.
+    out.write_text(text.replace("delta = 0.5", "delta = 0.25"))
+    res = run("evaluate", "--calibration", out, ep, check=False)
+    assert res.returncode != 0 and "crc32" in res.stderr and "sentinel calibrate" in res.stderr, res.stderr
+    lines = text.splitlines(keepends=True)
+    for n in range(len(lines)):
+        out.write_text("".join(lines[:n]))
+        res = run("evaluate", "--calibration", out, ep, check=False)
+        assert res.returncode != 0 and "cal.toml" in res.stderr, (n, res.stderr)
+    out.write_text(body.replace("calibration.v2", "calibration.v1") + "\n")
+    res = run("evaluate", "--calibration", out, ep, check=False)
+    assert res.returncode != 0 and "re-run `sentinel calibrate`" in res.stderr, res.stderr
 
 
 def test_any_numpy_layout_reads_the_same(tmp_path):

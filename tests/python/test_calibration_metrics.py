@@ -5,6 +5,7 @@ arithmetic), and TP/FP/TN/FN, rates and detection times recomputed from per-quer
 import json
 import math
 import tomllib
+import zlib
 from fractions import Fraction
 
 import numpy as np
@@ -59,7 +60,7 @@ def test_thresholds_and_metrics_match_numpy(tmp_path, episodes, rule, delta):
     out = tmp_path / "cal.toml"
     res = run("calibrate", root / "cal", "--delta", delta, "--quantile", rule, "--out", out)
     file = tomllib.loads(out.read_text())
-    assert file["format"] == "sentinel.calibration.v1"
+    assert file["format"] == "sentinel.calibration.v2" and file["end"]["crc32"]
     assert file["episodes"] == len(cal) and file["quantile"] == rule and file["delta"] == delta
     assert f"{len(cal)} successful" in res.stdout
     dets = ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance"]
@@ -110,19 +111,25 @@ def test_thresholds_and_metrics_match_numpy(tmp_path, episodes, rule, delta):
             assert got["detection_time_s"] is None
 
 
-def test_too_few_episodes_give_an_infinite_threshold(tmp_path, episodes):
+def test_too_few_episodes_write_no_calibration(tmp_path, episodes):
     root, cal, _, _ = episodes
     out = tmp_path / "cal.toml"
-    # 10 episodes at delta = 0.05: rank ceil(11 * 0.95) = 11 > 10.
-    res = run("calibrate", *cal[:10], "--delta", "0.05", "--out", out)
-    assert "+inf" in res.stdout and "too few" in res.stdout
-    file = tomllib.loads(out.read_text())
-    assert all(v == math.inf for v in file["thresholds"].values())
-    js = tmp_path / "eval.json"
-    run("evaluate", "--calibration", out, root / "test", "--json", js)
-    ev = json.loads(js.read_text())
-    mmd = ev["detectors"]["stac_mmd"]
-    assert mmd["tp"] == 0 and mmd["fp"] == 0 and mmd["detection_time_s"] is None and mmd["threshold"] == "inf"
+    # 10 episodes at delta = 0.05: rank ceil(11 * 0.95) = 11 > 10, the threshold would be +inf
+    # (a calibration that can never alarm): nothing is written, the exit is an error.
+    res = run("calibrate", *cal[:10], "--delta", "0.05", "--out", out, check=False)
+    assert res.returncode != 0
+    assert "+inf" in res.stderr and "too few" in res.stderr and "nothing written" in res.stderr, res.stderr
+    assert "stac_mmd" in res.stdout  # the table is still shown
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    # An infinite threshold written by hand (and sealed) is refused by evaluate too.
+    good = tmp_path / "good.toml"
+    run("calibrate", root / "cal", "--out", good)
+    text = good.read_text()
+    body = text[: text.index("[end]\n")]
+    body = "\n".join("stac_mmd = inf" if l.startswith("stac_mmd = ") else l for l in body.split("\n"))
+    good.write_text(body + f'[end]\ncrc32 = "{zlib.crc32(body.encode()):08x}"\n')
+    res = run("evaluate", "--calibration", good, root / "test", check=False)
+    assert res.returncode != 0 and "thresholds.stac_mmd" in res.stderr and "not finite" in res.stderr, res.stderr
 
 
 def test_empty_classes_give_null_rates(tmp_path, episodes):

@@ -44,7 +44,9 @@ class Verdict:
     threshold; all keyed by detector name (``stac_mmd``, ``stac_kl_forward``,
     ``stac_kl_reverse``, ``temporal_min``, ``output_variance``, ``scalar_<name>``), for the
     detectors computed in this episode. `alarm` is the combined alarm of the task's
-    `alarm_detectors`; it is never raised while `uncalibrated`.
+    `alarm_detectors`; it is never raised while `uncalibrated`. `recording_failed` says the
+    daemon could not write this episode's recording (disk full, retention budget, permissions):
+    the verdict itself is valid.
     """
 
     alarm: bool
@@ -61,6 +63,7 @@ class Verdict:
     kde_bandwidth: float
     vlm_status: int
     vlm_answer_unix_ns: int
+    recording_failed: bool = False
 
     @staticmethod
     def _from_raw(raw: Mapping[str, Any], slot_names: Sequence[str]) -> "Verdict":
@@ -81,6 +84,7 @@ class Verdict:
             kde_bandwidth=float(raw["kde_bandwidth"]),
             vlm_status=int(raw["vlm_status"]),
             vlm_answer_unix_ns=int(raw["vlm_answer_unix_ns"]),
+            recording_failed=bool(raw["recording_failed"]),
         )
 
 

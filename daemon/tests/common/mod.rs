@@ -33,6 +33,18 @@ pub struct DaemonProcess {
 }
 
 impl DaemonProcess {
+    /// [`DaemonProcess::start`], then waits (up to 10 s) until the daemon serves: a raw client
+    /// opens the services without waiting for them.
+    pub fn start_serving(tag: &str, extra_config: &str) -> DaemonProcess {
+        let daemon = DaemonProcess::start(tag, extra_config);
+        let options = sentinel_client::ConnectOptions {
+            timeout: Duration::from_secs(10),
+            ..sentinel_client::ConnectOptions::with_prefix(&daemon.prefix)
+        };
+        drop(sentinel_client::Monitor::connect(options).expect("the test daemon serves"));
+        daemon
+    }
+
     /// Starts a daemon with `extra` TOML appended to a test config (recording into
     /// `<dir>/rec`, calibrations from `<dir>/cal`).
     pub fn start(name: &str, extra: &str) -> DaemonProcess {
@@ -199,6 +211,9 @@ pub fn test_batch(seed: u64, q: usize, b: usize, h: usize, a: usize, drift_at: O
 
 type Ipc = ipc_threadsafe::Service;
 
+/// A check sent by a [`RawClient`], not yet answered.
+pub type RawPendingCheck = iceoryx2::pending_response::PendingResponse<Ipc, [f32], CheckHeader, Verdict, ()>;
+
 /// A client speaking the wire protocol with iceoryx2 alone (no sentinel-client), polling for
 /// answers: what a third-party client does with the official bindings.
 pub struct RawClient {
@@ -258,13 +273,38 @@ impl RawClient {
         }
     }
 
-    pub fn check(&self, header: CheckHeader, payload: &[f32]) -> Verdict {
+    /// This client's node id.
+    pub fn node_id(&self) -> u128 {
+        self.node.id().value()
+    }
+
+    /// Sends `request` as it is (its node id untouched) and waits for the answer.
+    pub fn control_as_is(&self, request: ControlRequest) -> ControlResponse {
+        let pending = self.control.send_copy(request).unwrap();
+        self.wake.notify().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            if let Some(r) = pending.receive().unwrap() {
+                return *r.payload();
+            }
+            assert!(Instant::now() < deadline, "no control answer");
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    /// Sends a check without waiting for its verdict.
+    pub fn send_check(&self, header: CheckHeader, payload: &[f32]) -> RawPendingCheck {
         let mut request = self.check.loan_slice_uninit(payload.len().max(1)).unwrap();
         *request.user_header_mut() = header;
         let request =
             if payload.is_empty() { request.write_from_fn(|_| 0.0) } else { request.write_from_slice(payload) };
         let pending = request.send().unwrap();
         self.wake.notify().unwrap();
+        pending
+    }
+
+    pub fn check(&self, header: CheckHeader, payload: &[f32]) -> Verdict {
+        let pending = self.send_check(header, payload);
         let deadline = Instant::now() + Duration::from_secs(5);
         loop {
             if let Some(r) = pending.receive().unwrap() {

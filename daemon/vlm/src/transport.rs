@@ -166,7 +166,10 @@ impl Transport {
             .and_then(parse_retry_after);
         let body = response.bytes().await.map_err(|e| self.transport_error(e))?;
         if status.is_success() {
-            providers::answer_text(self.provider.kind, &body).map_err(|e| self.redact(e))
+            // A server may echo the key in its answer too: nothing it sends is kept unredacted.
+            providers::answer_text(self.provider.kind, &body)
+                .map(|text| self.redact_text(&text))
+                .map_err(|e| self.redact(e))
         } else {
             let message = self.redact_text(&providers::error_message(&body));
             // Retry-After is only a promise on 429 and 503.

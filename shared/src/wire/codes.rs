@@ -28,6 +28,9 @@ pub mod error_code {
     pub const SHUTTING_DOWN: u32 = 11;
     /// An unexpected failure inside the daemon (logged there).
     pub const INTERNAL: u32 = 12;
+    /// A check or END for an episode that another client (node) began: an episode belongs to
+    /// the node that sent its BEGIN.
+    pub const NOT_OWNER: u32 = 13;
 }
 
 /// An error code as a Rust enum; `ErrorCode::from_code(c)` maps the wire value.
@@ -58,6 +61,8 @@ pub enum ErrorCode {
     ShuttingDown = error_code::SHUTTING_DOWN,
     /// See [`error_code::INTERNAL`].
     Internal = error_code::INTERNAL,
+    /// See [`error_code::NOT_OWNER`].
+    NotOwner = error_code::NOT_OWNER,
 }
 
 /// A wire error code this version does not know.
@@ -67,7 +72,7 @@ pub struct UnknownErrorCode(pub u32);
 
 impl ErrorCode {
     /// Every code, in wire order.
-    pub const ALL: [ErrorCode; 12] = [
+    pub const ALL: [ErrorCode; 13] = [
         ErrorCode::ProtocolVersion,
         ErrorCode::UnknownEpisode,
         ErrorCode::EpisodeEnded,
@@ -80,6 +85,7 @@ impl ErrorCode {
         ErrorCode::Capacity,
         ErrorCode::ShuttingDown,
         ErrorCode::Internal,
+        ErrorCode::NotOwner,
     ];
 
     /// The wire value.
@@ -110,6 +116,7 @@ impl ErrorCode {
             ErrorCode::Capacity => "capacity",
             ErrorCode::ShuttingDown => "shutting_down",
             ErrorCode::Internal => "internal",
+            ErrorCode::NotOwner => "not_owner",
         }
     }
 }

@@ -22,6 +22,9 @@ pub mod op {
     /// On `<prefix>/vlm` (not the control service): the VLM monitor's answers of `episode_id`
     /// (open, or among the recently ended), as JSON.
     pub const VLM_ANSWERS: u32 = 6;
+    /// On `<prefix>/vlm` (not the control service): the daemon's detailed status as JSON
+    /// (version, calibrations, recording), `sentinel status`'s source.
+    pub const STATUS_DETAIL: u32 = 7;
 }
 
 /// Values of [`ControlRequest::success`] for [`op::END`].
@@ -61,6 +64,9 @@ pub mod verdict_flags {
     pub const VLM: u32 = 4;
     /// The VLM half of the alarm: a finished VLM query counted as a failure (latched).
     pub const VLM_ALARM: u32 = 8;
+    /// The episode's recording could not be written (disk full, permissions, retention budget
+    /// exhausted): the verdict is valid, the recording of this episode is incomplete. Latched.
+    pub const RECORDING_FAILED: u32 = 16;
 }
 
 /// Values of [`Verdict::vlm_status`]: the VLM monitor's state (`sentinel_core::vlm::VlmState`).
@@ -478,6 +484,11 @@ impl Verdict {
     /// Whether the VLM half of the alarm is raised (a VLM query counted as a failure).
     pub fn vlm_alarm(&self) -> bool {
         self.flags & verdict_flags::VLM_ALARM != 0
+    }
+
+    /// Whether the episode's recording failed ([`verdict_flags::RECORDING_FAILED`]).
+    pub fn recording_failed(&self) -> bool {
+        self.flags & verdict_flags::RECORDING_FAILED != 0
     }
 
     /// Whether detector slot `slot` alarmed.

@@ -125,6 +125,9 @@ pub fn score_all(
             if let Err(reason) = keep(&ep.meta) {
                 return Ok(Err(reason));
             }
+            if ep.queries == 0 {
+                return Ok(Err("no queries (ended before its first check)".into()));
+            }
             setup.check_episode(&ep.meta).map_err(|e| e.to_string())?;
             let scores = scorer.score(&ep, &options).map_err(|e| e.to_string())?;
             Ok(Ok(Scored { path: path.clone(), meta: ep.meta, scores }))

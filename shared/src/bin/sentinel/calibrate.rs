@@ -1,4 +1,6 @@
-//! `sentinel calibrate EPISODES... --out FILE`: thresholds from the successful episodes.
+//! `sentinel calibrate EPISODES... --out FILE`: thresholds from the successful episodes, written
+//! atomically as a self-checking `sentinel.calibration.v2` file; nothing is written when a
+//! threshold would be infinite (too few episodes) or an alarm detector cannot be calibrated.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -132,6 +134,21 @@ pub fn run(args: Args) -> Result<ExitCode> {
         stac: setup.stac.clone(),
         thresholds,
     };
+    if let Some(missing) =
+        file.stac.alarm.iter().find(|d| *d != sentinel_core::task::VLM_ALARM && !file.thresholds.contains_key(*d))
+    {
+        out!("{}", table.render());
+        bail!(
+            "alarm detector {missing} (stac.alarm) could not be calibrated (not computed for every episode); \
+             nothing written to {}",
+            args.out.display()
+        );
+    }
+    if let Some(msg) = &too_few {
+        // A calibration that can never raise an alarm is not written (the daemon would refuse it).
+        out!("{}", table.render());
+        bail!("{msg}; nothing written to {}", args.out.display());
+    }
     file.save(&args.out)?;
 
     let rule = match args.quantile {
@@ -152,9 +169,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
     outln!("{rule}");
     outln!("settings: {}\n", setup.describe());
     out!("{}", table.render());
-    if let Some(msg) = too_few {
-        outln!("\nWARNING: {msg}");
-    }
     outln!("\nwrote {}", args.out.display());
     if args.strict && !failures.is_empty() {
         bail!("{} input(s) could not be processed (--strict)", failures.len());

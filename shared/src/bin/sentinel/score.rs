@@ -27,6 +27,12 @@ pub struct Args {
 pub fn run(args: Args) -> Result<ExitCode> {
     let setup = args.stac.resolve()?;
     let episode = Episode::load(&args.episode)?;
+    if episode.queries == 0 {
+        anyhow::bail!(
+            "{}: no queries (Q = 0): the episode ended before its first check, nothing to score",
+            args.episode.join(sentinel_core::episode::ACTIONS_FILE).display()
+        );
+    }
     setup.check_episode(&episode.meta).with_context(|| args.episode.display().to_string())?;
     let scores = EpisodeScorer::new()
         .score(&episode, &setup.options())

@@ -1,15 +1,18 @@
-//! `sentinel status`: what the running `sentineld` is doing (clients, open episodes, checks
-//! served, compute-time percentiles), from one STATUS request on its control service.
+//! `sentinel status`: what the running `sentineld` is doing (version, uptime, clients, open
+//! episodes, checks served, compute-time percentiles, calibrations in force and rejected,
+//! alarm counts, recording, limits), from one `STATUS_DETAIL` request on its `<prefix>/vlm`
+//! service (JSON, `docs/wire.md`). `--json` prints the daemon's JSON as it came.
 //!
 //! Speaks the wire protocol (`sentinel_core::wire`, `docs/wire.md`) with iceoryx2 directly:
 //! this binary lives in `sentinel-core`, which the Rust client crate depends on.
 
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 use iceoryx2::prelude::*;
-use sentinel_core::wire::{ControlRequest, ControlResponse, PROTOCOL_VERSION, ServiceNames, decode_text, op};
+use sentinel_core::wire::{ControlRequest, PROTOCOL_VERSION, ServiceNames, op};
+use serde_json::Value;
 
 /// Arguments of `sentinel status`.
 #[derive(Debug, clap::Args)]
@@ -20,28 +23,42 @@ pub struct Args {
     /// How long to wait for the answer, milliseconds.
     #[arg(long, default_value_t = 2000)]
     pub timeout_ms: u64,
-    /// Print JSON instead of a table.
+    /// Print the daemon's JSON instead of a summary.
     #[arg(long)]
     pub json: bool,
 }
 
-/// One STATUS round trip; polls (status is rare) instead of owning a wake-up service.
-fn query(prefix: &str, timeout: Duration) -> Result<ControlResponse> {
+/// The iceoryx2 configuration: with `$SENTINEL_RUNTIME_DIR` (a daemon with a private domain,
+/// `service.runtime_dir`), the `iceoryx2.toml` the daemon wrote there.
+fn iceoryx2_config() -> Result<Config> {
+    let Some(dir) = std::env::var_os("SENTINEL_RUNTIME_DIR").filter(|v| !v.is_empty()) else {
+        return Ok(Config::global_config().clone());
+    };
+    let file = std::path::Path::new(&dir).join("iceoryx2.toml");
+    std::fs::File::open(&file).with_context(|| format!("SENTINEL_RUNTIME_DIR: cannot read {}", file.display()))?;
+    let path = FilePath::new(file.as_os_str().as_encoded_bytes())
+        .map_err(|e| anyhow::anyhow!("{} is not an iceoryx2 file path: {e:?}", file.display()))?;
+    Config::from_file(&path).map_err(|e| anyhow::anyhow!("cannot load {}: {e:?}", file.display()))
+}
+
+/// One STATUS_DETAIL round trip; polls (status is rare) instead of owning a wake-up service.
+fn query(prefix: &str, timeout: Duration) -> Result<(Vec<u8>, Value)> {
     let names = ServiceNames::new(prefix)?;
     let node = NodeBuilder::new()
+        .config(&iceoryx2_config()?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("creating an iceoryx2 node: {e:?}"))?;
     let name = |n: String| ServiceName::new(&n).map_err(|e| anyhow::anyhow!("service name {n:?}: {e:?}"));
     let service = node
-        .service_builder(&name(names.control())?)
-        .request_response::<ControlRequest, ControlResponse>()
+        .service_builder(&name(names.vlm())?)
+        .request_response::<ControlRequest, [u8]>()
         .open()
         .map_err(|e| anyhow::anyhow!("no sentineld serves prefix {prefix:?} ({e:?})"))?;
     if service.dynamic_config().number_of_servers() == 0 {
         bail!("no sentineld serves prefix {prefix:?}");
     }
-    let client = service.client_builder().create().map_err(|e| anyhow::anyhow!("control client: {e:?}"))?;
+    let client = service.client_builder().create().map_err(|e| anyhow::anyhow!("status client: {e:?}"))?;
     let wake = node
         .service_builder(&name(names.daemon_wake())?)
         .event()
@@ -50,20 +67,21 @@ fn query(prefix: &str, timeout: Duration) -> Result<ControlResponse> {
         .notifier_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
-    let request = ControlRequest { op: op::STATUS, pid: std::process::id(), ..ControlRequest::default() };
+    let request = ControlRequest { op: op::STATUS_DETAIL, pid: std::process::id(), ..ControlRequest::default() };
     let pending = client.send_copy(request).map_err(|e| anyhow::anyhow!("sending the status request: {e:?}"))?;
     let _ = wake.notify();
     let deadline = Instant::now() + timeout;
     loop {
         if let Some(answer) = pending.receive().map_err(|e| anyhow::anyhow!("receiving the status: {e:?}"))? {
-            let answer = *answer.payload();
-            if answer.error != 0 {
-                bail!("sentineld refused: code {}: {}", answer.error, decode_text(&answer.message).unwrap_or("?"));
+            let raw = answer.payload().to_vec();
+            let json: Value = serde_json::from_slice(&raw).context("the daemon's status is not JSON")?;
+            if json["error"].as_u64().unwrap_or(0) != 0 {
+                bail!("sentineld refused: code {}: {}", json["error"], json["message"].as_str().unwrap_or("?"));
             }
-            if answer.protocol_version != PROTOCOL_VERSION {
-                bail!("sentineld speaks protocol {}, this tool {PROTOCOL_VERSION}", answer.protocol_version);
+            if json["protocol_version"].as_u64() != Some(PROTOCOL_VERSION as u64) {
+                bail!("sentineld speaks protocol {}, this tool {PROTOCOL_VERSION}", json["protocol_version"]);
             }
-            return Ok(answer);
+            return Ok((raw, json));
         }
         if Instant::now() >= deadline {
             bail!("sentineld (prefix {prefix:?}) did not answer within {timeout:?}");
@@ -72,46 +90,189 @@ fn query(prefix: &str, timeout: Duration) -> Result<ControlResponse> {
     }
 }
 
+/// A JSON number for people: `-` when missing or null.
+fn num(v: &Value, digits: usize) -> String {
+    match v.as_f64() {
+        Some(x) if v.is_u64() || v.is_i64() => format!("{}", x as i64),
+        Some(x) => format!("{x:.digits$}"),
+        None => "-".into(),
+    }
+}
+
+/// How long ago a Unix time was, for people.
+fn ago(unix_s: &Value) -> String {
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+    match unix_s.as_f64() {
+        Some(t) => format!("{:.0} s ago", (now - t).max(0.0)),
+        None => "-".into(),
+    }
+}
+
+/// The summary `sentinel status` prints.
+pub fn render(s: &Value) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let w = &mut out;
+    let _ = writeln!(
+        w,
+        "sentineld {} (protocol {}, prefix {}, pid {}), up {} s",
+        s["version"].as_str().unwrap_or("?"),
+        s["protocol_version"],
+        s["prefix"].as_str().unwrap_or("?"),
+        s["pid"],
+        num(&s["uptime_s"], 0)
+    );
+    let _ = writeln!(w, "  clients          {}", num(&s["clients"], 0));
+    let _ = writeln!(w, "  open episodes    {}", num(&s["open_episodes"], 0));
+    let _ = writeln!(w, "  episodes begun   {}", num(&s["episodes_begun"], 0));
+    let _ = writeln!(w, "  checks served    {}", num(&s["checks_served"], 0));
+    let c = &s["compute_us"];
+    let _ = writeln!(
+        w,
+        "  compute (us)     p50 {}  p99 {}  p99.9 {}  max {}  (last {} checks)",
+        num(&c["p50"], 1),
+        num(&c["p99"], 1),
+        num(&c["p999"], 1),
+        num(&c["max"], 1),
+        num(&c["samples"], 0)
+    );
+    let l = &s["limits"];
+    let _ = writeln!(
+        w,
+        "  limits           B <= {}, h <= {}, |A| <= {}, scalars <= {}, frame <= {} bytes",
+        l["max_batch"], l["max_horizon"], l["max_action_dim"], l["max_scalars"], l["max_frame_bytes"]
+    );
+    let cal = &s["calibration"];
+    let _ = writeln!(w, "\ncalibrations ({})", cal["dir"].as_str().unwrap_or("no calibration_dir"));
+    if let Some(e) = cal["folder_error"].as_str() {
+        let _ = writeln!(w, "  ERROR: {e}: every task is uncalibrated");
+    }
+    let calibrated = cal["calibrated"].as_array().cloned().unwrap_or_default();
+    if calibrated.is_empty() {
+        let _ = writeln!(w, "  (no task is calibrated)");
+    }
+    for t in &calibrated {
+        let _ = writeln!(
+            w,
+            "  {}: {} rule, delta = {}, {} episodes, alarm on {}; loaded {} from {}",
+            t["task"].as_str().unwrap_or("?"),
+            t["quantile"].as_str().unwrap_or("?"),
+            t["delta"],
+            t["episodes"],
+            t["alarm"]
+                .as_array()
+                .map(|a| a.iter().filter_map(Value::as_str).collect::<Vec<_>>().join(", "))
+                .unwrap_or_default(),
+            ago(&t["loaded_unix_s"]),
+            t["file"].as_str().unwrap_or("?")
+        );
+        if let Some(th) = t["thresholds"].as_object() {
+            let list: Vec<String> = th.iter().map(|(d, v)| format!("{d} {}", num(v, 4))).collect();
+            let _ = writeln!(w, "      thresholds: {}", list.join(", "));
+        }
+    }
+    for r in cal["rejected"].as_array().cloned().unwrap_or_default() {
+        let _ = writeln!(
+            w,
+            "  REJECTED (task {} is UNCALIBRATED, since {}): {}",
+            r["task"].as_str().unwrap_or("?"),
+            ago(&r["since_unix_s"]),
+            r["reason"].as_str().unwrap_or("?")
+        );
+    }
+    if let Some(tasks) = s["alarms"].as_object().filter(|t| !t.is_empty()) {
+        let _ = writeln!(w, "\nalarms (episodes)");
+        for (task, a) in tasks {
+            let crossed: Vec<String> = a["detectors"]
+                .as_object()
+                .map(|d| d.iter().filter(|(_, n)| n.as_u64() != Some(0)).map(|(d, n)| format!("{d} {n}")).collect())
+                .unwrap_or_default();
+            let _ = writeln!(
+                w,
+                "  {task}: {} begun ({} uncalibrated), {} alarmed; crossed: {}",
+                a["episodes"],
+                a["uncalibrated_episodes"],
+                a["alarmed_episodes"],
+                if crossed.is_empty() { "none".to_string() } else { crossed.join(", ") }
+            );
+        }
+    }
+    match s["recording"].as_object() {
+        Some(r) => {
+            let _ = writeln!(w, "\nrecording");
+            for (k, v) in r {
+                let _ = writeln!(
+                    w,
+                    "  {k:<22} {}",
+                    match v {
+                        Value::String(t) => t.clone(),
+                        Value::Null => "-".into(),
+                        other => other.to_string(),
+                    }
+                );
+            }
+        }
+        None => {
+            let _ = writeln!(w, "\nrecording        off");
+        }
+    }
+    match s["vlm"].as_object() {
+        Some(v) => {
+            let _ = writeln!(
+                w,
+                "vlm              {} model {}",
+                v.get("provider").and_then(Value::as_str).unwrap_or("?"),
+                v.get("model").and_then(Value::as_str).unwrap_or("?")
+            );
+        }
+        None => {
+            let _ = writeln!(w, "vlm              off");
+        }
+    }
+    out
+}
+
 /// Runs `sentinel status`.
 pub fn run(args: Args) -> Result<ExitCode> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let s = query(&args.prefix, Duration::from_millis(args.timeout_ms)).context("sentinel status")?;
-    let pct = [s.compute_us_p50, s.compute_us_p99, s.compute_us_p999, s.compute_us_max];
+    let (raw, json) = query(&args.prefix, Duration::from_millis(args.timeout_ms)).context("sentinel status")?;
     if args.json {
-        let finite = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
-        let doc = serde_json::json!({
-            "prefix": args.prefix,
-            "pid": s.daemon_pid,
-            "uptime_s": s.uptime_s,
-            "clients": s.clients,
-            "open_episodes": s.open_episodes,
-            "episodes_begun": s.episodes_begun,
-            "checks_served": s.checks_served,
-            "compute_us": {"p50": finite(pct[0]), "p99": finite(pct[1]), "p999": finite(pct[2]), "max": finite(pct[3]),
-                           "samples": s.compute_samples},
-            "limits": {"max_batch": s.max_batch, "max_horizon": s.max_horizon,
-                       "max_action_dim": s.max_action_dim, "max_scalars": s.max_scalars},
-        });
-        println!("{}", serde_json::to_string_pretty(&doc)?);
-        return Ok(ExitCode::SUCCESS);
+        println!("{}", String::from_utf8_lossy(&raw));
+    } else {
+        print!("{}", render(&json));
     }
-    let us = |v: f64| if v.is_finite() { format!("{v:.1}") } else { "-".into() };
-    println!("sentineld (prefix {}, pid {}), up {:.0} s", args.prefix, s.daemon_pid, s.uptime_s);
-    println!("  clients          {}", s.clients);
-    println!("  open episodes    {}", s.open_episodes);
-    println!("  episodes begun   {}", s.episodes_begun);
-    println!("  checks served    {}", s.checks_served);
-    println!(
-        "  compute (us)     p50 {}  p99 {}  p99.9 {}  max {}  (last {} checks)",
-        us(pct[0]),
-        us(pct[1]),
-        us(pct[2]),
-        us(pct[3]),
-        s.compute_samples
-    );
-    println!(
-        "  limits           B <= {}, h <= {}, |A| <= {}, scalars <= {}",
-        s.max_batch, s.max_horizon, s.max_action_dim, s.max_scalars
-    );
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn render_shows_calibrations_rejections_and_alarms() {
+        let s = serde_json::json!({
+            "error": 0, "version": "0.1.0", "protocol_version": 1, "prefix": "p", "pid": 7, "uptime_s": 3.2,
+            "clients": 1, "open_episodes": 0, "episodes_begun": 2, "checks_served": 9,
+            "compute_us": {"p50": 10.0, "p99": null, "p999": null, "max": 12.5, "samples": 9},
+            "limits": {"max_batch": 1024, "max_horizon": 256, "max_action_dim": 64, "max_scalars": 8, "max_frame_bytes": 1},
+            "calibration": {"dir": "/cal", "folder_error": null,
+                "calibrated": [{"task": "a", "file": "/cal/a.toml", "quantile": "conformal", "delta": 0.05, "episodes": 50,
+                                "alarm": ["stac_mmd"], "thresholds": {"stac_mmd": 0.4364}, "loaded_unix_s": 0.0}],
+                "rejected": [{"task": "b", "file": "/cal/b.toml", "reason": "/cal/b.toml: no [end] table", "since_unix_s": 0.0}]},
+            "alarms": {"a": {"episodes": 2, "uncalibrated_episodes": 0, "alarmed_episodes": 1, "detectors": {"stac_mmd": 1, "output_variance": 0}}},
+            "recording": null, "vlm": null,
+        });
+        let text = render(&s);
+        for needle in [
+            "sentineld 0.1.0 (protocol 1, prefix p, pid 7)",
+            "p50 10.0  p99 -",
+            "a: conformal rule, delta = 0.05, 50 episodes, alarm on stac_mmd",
+            "thresholds: stac_mmd 0.4364",
+            "REJECTED (task b is UNCALIBRATED",
+            "a: 2 begun (0 uncalibrated), 1 alarmed; crossed: stac_mmd 1",
+            "recording        off",
+        ] {
+            assert!(text.contains(needle), "{needle:?} not in\n{text}");
+        }
+    }
 }

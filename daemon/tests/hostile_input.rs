@@ -1,0 +1,196 @@
+//! Hostile or careless input on the wire: another node's episode, forged node ids, unknown
+//! flag bits, non-finite BEGIN numbers, bad scalar names. Each is refused with a typed error
+//! and leaves the daemon (and the owner's episode) serving.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use sentinel_client::{ClientError, ConnectOptions, EpisodeSpec, Monitor};
+use sentinel_core::wire::{
+    CheckHeader, ControlRequest, ControlResponse, ErrorCode, Verdict, control_flags, decode_text, encode_text,
+    error_code, op,
+};
+
+const B: usize = 8;
+const H: usize = 6;
+const K: usize = 3;
+const A: usize = 2;
+
+fn begin_request(task: &str) -> ControlRequest {
+    let mut r = ControlRequest {
+        op: op::BEGIN,
+        horizon: H as u32,
+        exec_horizon: K as u32,
+        batch: B as u32,
+        action_dim: A as u32,
+        ..Default::default()
+    };
+    encode_text(&mut r.task, task);
+    r
+}
+
+fn header(episode_id: u64, q: u64) -> CheckHeader {
+    CheckHeader {
+        episode_id,
+        query_index: q,
+        batch: B as u32,
+        horizon: H as u32,
+        action_dim: A as u32,
+        ..Default::default()
+    }
+}
+
+fn message(text: &[u8]) -> String {
+    decode_text(text).unwrap().to_owned()
+}
+
+#[track_caller]
+fn refused_control(r: &ControlResponse, code: u32, mentions: &str) {
+    let m = message(&r.message);
+    assert_eq!(r.error, code, "expected code {code}, got {}: {m}", r.error);
+    assert!(m.contains(mentions), "message {m:?} should mention {mentions:?}");
+}
+
+#[track_caller]
+fn refused_check(v: &Verdict, code: u32, mentions: &str) {
+    let m = message(&v.message);
+    assert_eq!(v.error, code, "expected code {code}, got {}: {m}", v.error);
+    assert!(m.contains(mentions), "message {m:?} should mention {mentions:?}");
+}
+
+#[test]
+fn checks_and_end_from_another_node_are_refused_as_not_owner() {
+    let daemon = DaemonProcess::start_serving("owner", "");
+    let owner = RawClient::open(&daemon.prefix);
+    let intruder = RawClient::open(&daemon.prefix);
+    let r = owner.control(begin_request("owned"));
+    assert_eq!(r.error, 0, "{}", message(&r.message));
+    let id = r.episode_id;
+    let data = test_batch(1, 0, B, H, A, None);
+
+    // Checks and END from another node.
+    refused_check(&intruder.check(header(id, 0), &data), error_code::NOT_OWNER, "belongs to");
+    let end = ControlRequest { op: op::END, episode_id: id, success: 1, ..Default::default() };
+    refused_control(&intruder.control(end), error_code::NOT_OWNER, "belongs to");
+    // Claiming the owner's node id does not help: the daemon knows which node sent it.
+    let mut forged = end;
+    forged.set_node_id(owner.node_id());
+    refused_control(&intruder.control_as_is(forged), error_code::BAD_REQUEST, "node id");
+    let mut forged_bye = ControlRequest { op: op::BYE, ..Default::default() };
+    forged_bye.set_node_id(owner.node_id());
+    refused_control(&intruder.control_as_is(forged_bye), error_code::BAD_REQUEST, "node id");
+
+    // The owner's episode is untouched: query 0 is next, and END works.
+    let v = owner.check(header(id, 0), &data);
+    assert_eq!((v.error, v.query_index), (0, 0), "{}", message(&v.message));
+    refused_check(&intruder.check(header(id, 1), &data), error_code::NOT_OWNER, "belongs to");
+    let v = owner.check(header(id, 1), &test_batch(1, 1, B, H, A, None));
+    assert_eq!((v.error, v.query_index), (0, 1), "{}", message(&v.message));
+    // An owner that states no node id (0) is still known by its real one.
+    let mut unstated = end;
+    unstated.set_node_id(0);
+    assert_eq!(owner.control_as_is(unstated).error, 0);
+
+    // Through the Rust client: another connection's raw check of a client episode.
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(10),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .unwrap();
+    let mut episode = monitor.begin(EpisodeSpec::new("owned", H, K, B, A)).unwrap();
+    refused_check(&intruder.check(header(episode.id(), 0), &data), error_code::NOT_OWNER, "belongs to");
+    let end = ControlRequest { op: op::END, episode_id: episode.id(), ..Default::default() };
+    refused_control(&intruder.control(end), error_code::NOT_OWNER, "belongs to");
+    let v = episode.check_slice(&data, None, &[]).unwrap();
+    assert_eq!(v.query_index, 0);
+    episode.end(Some(true)).unwrap();
+    assert_eq!(ErrorCode::from_code(error_code::NOT_OWNER).unwrap().unwrap().name(), "not_owner");
+}
+
+#[test]
+fn unknown_flag_bits_are_refused() {
+    let daemon = DaemonProcess::start_serving("flags", "");
+    let raw = RawClient::open(&daemon.prefix);
+    let r = raw.control(begin_request("flags"));
+    assert_eq!(r.error, 0);
+    let id = r.episode_id;
+    let data = test_batch(2, 0, B, H, A, None);
+    for flags in [2u32, 0x8000_0000, 3] {
+        let v = raw.check(CheckHeader { flags, ..header(id, 0) }, &data);
+        refused_check(&v, error_code::BAD_REQUEST, "flag bits");
+    }
+    for (op, flags) in [(op::HELLO, 2u32), (op::HELLO, control_flags::WANTS_WAKE | 0x100), (op::STATUS, 4)] {
+        let r = raw.control(ControlRequest { op, flags, ..Default::default() });
+        refused_control(&r, error_code::BAD_REQUEST, "flag bits");
+    }
+    let r = raw.control(ControlRequest { flags: 8, ..begin_request("flags") });
+    refused_control(&r, error_code::BAD_REQUEST, "flag bits");
+    // The episode is intact.
+    let v = raw.check(header(id, 0), &data);
+    assert_eq!((v.error, v.query_index), (0, 0));
+}
+
+#[test]
+fn begin_numbers_must_be_finite_and_non_negative() {
+    let daemon = DaemonProcess::start_serving("floats", "");
+    let raw = RawClient::open(&daemon.prefix);
+    for bad in [-1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -1e-9] {
+        let r = raw.control(ControlRequest { time_limit_s: bad, ..begin_request("floats") });
+        refused_control(&r, error_code::BAD_REQUEST, "time_limit_s");
+        let r = raw.control(ControlRequest { rate_hz: bad, ..begin_request("floats") });
+        refused_control(&r, error_code::BAD_REQUEST, "rate_hz");
+    }
+    // 0 means "not given"; positive numbers are fine.
+    let r = raw.control(ControlRequest { time_limit_s: 0.0, rate_hz: 0.0, ..begin_request("floats") });
+    assert_eq!(r.error, 0, "{}", message(&r.message));
+    let r = raw.control(ControlRequest { time_limit_s: 12.5, rate_hz: 20.0, ..begin_request("floats") });
+    assert_eq!(r.error, 0, "{}", message(&r.message));
+    // The Rust client refuses them before sending.
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(10),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .unwrap();
+    let mut spec = EpisodeSpec::new("floats", H, K, B, A);
+    spec.rate_hz = Some(f64::INFINITY);
+    assert!(matches!(monitor.begin(spec.clone()), Err(ClientError::InvalidInput(m)) if m.contains("rate_hz")));
+    spec.rate_hz = None;
+    spec.time_limit_s = Some(-1.0);
+    assert!(matches!(monitor.begin(spec), Err(ClientError::InvalidInput(m)) if m.contains("time_limit_s")));
+}
+
+#[test]
+fn scalar_names_are_validated_like_task_names() {
+    let daemon = DaemonProcess::start_serving("scalars", "");
+    let raw = RawClient::open(&daemon.prefix);
+    let with_scalars = |names: &str, count: u32| {
+        let mut r = ControlRequest { scalar_count: count, ..begin_request("scalars") };
+        encode_text(&mut r.scalar_names, names);
+        raw.control(r)
+    };
+    for (names, count, mentions) in [
+        ("../x", 1, "\"../x\""),
+        (".hidden", 1, "\".hidden\""),
+        ("a/b", 1, "\"a/b\""),
+        ("sp ace", 1, "\"sp ace\""),
+        ("a,,b", 3, "\"\""),
+        ("loss,loss", 2, "given twice"),
+    ] {
+        refused_control(&with_scalars(names, count), error_code::BAD_REQUEST, mentions);
+    }
+    let r = with_scalars("ddpm_loss,entropy-2,v.1", 3);
+    assert_eq!(r.error, 0, "{}", message(&r.message));
+    // The Rust client refuses them before sending.
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(10),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .unwrap();
+    for names in [vec!["../x"], vec!["a", "a"], vec![".x"]] {
+        let mut spec = EpisodeSpec::new("scalars", H, K, B, A);
+        spec.scalars = names.iter().map(|s| s.to_string()).collect();
+        assert!(matches!(monitor.begin(spec), Err(ClientError::InvalidInput(_))), "{names:?}");
+    }
+}
