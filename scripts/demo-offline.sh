@@ -22,7 +22,11 @@ echo "== generating synthetic $task episodes"
 
 echo
 echo "== sentinel score $out/$task/test/failure-030 --task $task  (first and last queries)"
-"$sentinel" score "$out/$task/test/failure-030" --task "$task" | { head -n 8; echo "..."; tail -n 10; }
+# Captured first: `head` in a pipe reads ahead a whole buffer, leaving `tail` nothing.
+scored="$("$sentinel" score "$out/$task/test/failure-030" --task "$task")"
+head -n 8 <<<"$scored"
+echo "..."
+tail -n 10 <<<"$scored"
 
 echo
 echo "== sentinel calibrate $out/$task/calibration --task $task --delta 0.05 --out $out/$task/calibration.toml"

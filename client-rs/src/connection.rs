@@ -111,7 +111,7 @@ fn private_domain() -> bool {
 /// defaults).
 pub(crate) fn iceoryx2_config() -> Result<Config, ClientError> {
     let Some(dir) = std::env::var_os(RUNTIME_DIR_ENV).filter(|v| !v.is_empty()) else {
-        return Ok(Config::global_config().clone());
+        return Ok(quiet_global_config().clone());
     };
     let file = std::path::Path::new(&dir).join("iceoryx2.toml");
     let unavailable = |why: String| {
@@ -127,6 +127,61 @@ pub(crate) fn iceoryx2_config() -> Result<Config, ClientError> {
     let path = FilePath::new(file.as_os_str().as_encoded_bytes())
         .map_err(|e| unavailable(format!("{} is not an iceoryx2 file path: {e:?}", file.display())))?;
     Config::from_file(&path).map_err(|e| unavailable(format!("cannot load {}: {e:?}", file.display())))
+}
+
+/// `Config::global_config()` without its warning "No config file was loaded, a config with
+/// default values will be used", printed on stderr by every process that has no iceoryx2
+/// config file (the usual case) whatever its own log level is for.
+///
+/// The first call looks for the files iceoryx2 would load (`config/iceoryx2.toml`,
+/// `$HOME/.config/iceoryx2/iceoryx2.toml`, `/etc/iceoryx2/iceoryx2.toml`). Only when none is
+/// there does it raise iceoryx2's log level to `Error` for the duration of the
+/// `global_config()` call, then put the level back: with a file present, a file iceoryx2 cannot
+/// read is still reported, and errors are never hidden. A global config the application set up
+/// itself is used as is.
+fn quiet_global_config() -> &'static Config {
+    static FIRST: std::sync::Once = std::sync::Once::new();
+    FIRST.call_once(|| {
+        if iceoryx2_config_file_may_exist() {
+            let _ = Config::global_config();
+            return;
+        }
+        let before = iceoryx2_log::get_log_level();
+        if before < LogLevel::Error as u8 {
+            iceoryx2::prelude::set_log_level(LogLevel::Error);
+        }
+        let _ = Config::global_config();
+        if before < LogLevel::Error as u8 {
+            iceoryx2::prelude::set_log_level(log_level_of(before));
+        }
+    });
+    Config::global_config()
+}
+
+/// Whether one of the files `Config::global_config()` tries may be there (anything but "not
+/// found" counts, as does an unknown home folder).
+fn iceoryx2_config_file_may_exist() -> bool {
+    let Some(home) = std::env::var_os("HOME").filter(|h| !h.is_empty()) else {
+        return true;
+    };
+    let candidates = [
+        std::path::PathBuf::from("config/iceoryx2.toml"),
+        std::path::Path::new(&home).join(".config/iceoryx2/iceoryx2.toml"),
+        std::path::PathBuf::from("/etc/iceoryx2/iceoryx2.toml"),
+    ];
+    candidates.iter().any(|path| !matches!(std::fs::metadata(path), Err(e) if e.kind() == std::io::ErrorKind::NotFound))
+}
+
+/// The [`LogLevel`] `iceoryx2_log::get_log_level` encodes as `level`.
+fn log_level_of(level: u8) -> LogLevel {
+    match level {
+        0 => LogLevel::Trace,
+        1 => LogLevel::Debug,
+        2 => LogLevel::Info,
+        3 => LogLevel::Warn,
+        4 => LogLevel::Error,
+        _ => LogLevel::Fatal,
+    }
 }
 
 fn service_name(name: &str) -> Result<ServiceName, ClientError> {

@@ -12,20 +12,22 @@ pub const DEFAULT_CONFIG: &str = include_str!("../../config/sentineld.toml");
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read {path}: {source}")]
+    // The cause is part of the message, not a `source`: a report that prints the chain would
+    // print it twice.
+    #[error("cannot read {path}: {cause}")]
     Read {
         /// The file.
         path: PathBuf,
         /// The cause.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// Not TOML, unknown key, or a value of the wrong type (toml names the key).
-    #[error("{origin}: {source}")]
+    #[error("{origin}: {}", cause.to_string().trim_end())]
     Parse {
         /// The file, or "built-in default".
         origin: String,
-        /// The cause.
-        source: Box<toml::de::Error>,
+        /// The cause (in the message, not a `source`, as for `Read`).
+        cause: Box<toml::de::Error>,
     },
     /// A value outside its range.
     #[error("{origin}: `{key}` {reason}")]
@@ -223,17 +225,31 @@ impl DaemonConfig {
         Self::parse(DEFAULT_CONFIG, "built-in default").expect("the embedded default configuration is valid")
     }
 
-    /// Reads and validates a file; keys it leaves out keep their default.
+    /// Reads and validates a file; keys it leaves out keep their default. Relative paths the
+    /// file sets ([`RELATIVE_PATH_KEYS`]) are taken relative to the file's folder.
     pub fn load(path: &Path) -> Result<DaemonConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
-        Self::parse(&text, &path.display().to_string())
+        let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Read { path: path.into(), cause })?;
+        let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        let folder = absolute.parent().unwrap_or(Path::new("/"));
+        Self::parse_in(&text, &path.display().to_string(), Some(folder))
     }
 
-    /// Parses TOML text layered over the default, then validates it.
+    /// Parses TOML text layered over the default, then validates it. Relative paths stay
+    /// relative to the working directory (as in the built-in default).
     pub fn parse(text: &str, origin: &str) -> Result<DaemonConfig, ConfigError> {
-        let parse_err = |source| ConfigError::Parse { origin: origin.to_owned(), source: Box::new(source) };
+        Self::parse_in(text, origin, None)
+    }
+
+    /// [`DaemonConfig::parse`], with the relative paths `text` sets for
+    /// [`RELATIVE_PATH_KEYS`] joined onto `folder` when there is one. Keys `text` leaves out
+    /// keep the built-in default's value, relative to the working directory.
+    pub fn parse_in(text: &str, origin: &str, folder: Option<&Path>) -> Result<DaemonConfig, ConfigError> {
+        let parse_err = |cause| ConfigError::Parse { origin: origin.to_owned(), cause: Box::new(cause) };
         let mut merged: toml::Table = DEFAULT_CONFIG.parse().map_err(parse_err)?;
-        let user: toml::Table = text.parse().map_err(parse_err)?;
+        let mut user: toml::Table = text.parse().map_err(parse_err)?;
+        if let Some(folder) = folder {
+            resolve_relative_paths(&mut user, folder);
+        }
         for (section, value) in user {
             match (merged.get_mut(&section), value) {
                 (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over),
@@ -364,6 +380,40 @@ impl DaemonConfig {
     }
 }
 
+/// The keys holding a file or folder that a configuration file may give relative to its own
+/// folder (`vlm.tasks.*.references_dir` too). `service.runtime_dir` must be absolute.
+pub const RELATIVE_PATH_KEYS: [&str; 5] =
+    ["tasks.dir", "tasks.calibration_dir", "recording.dir", "vlm.config", "vlm.references_dir"];
+
+/// Joins every non-empty relative path of [`RELATIVE_PATH_KEYS`] (and of
+/// `vlm.tasks.*.references_dir`) in `user` onto `folder`. Values of the wrong type are left for
+/// serde to name.
+fn resolve_relative_paths(user: &mut toml::Table, folder: &Path) {
+    fn resolve(value: Option<&mut toml::Value>, folder: &Path) {
+        if let Some(toml::Value::String(path)) = value
+            && !path.is_empty()
+            && Path::new(path.as_str()).is_relative()
+        {
+            *path = folder.join(path.as_str()).to_string_lossy().into_owned();
+        }
+    }
+    for key in RELATIVE_PATH_KEYS {
+        let (section, name) = key.split_once('.').expect("dotted keys");
+        if let Some(toml::Value::Table(table)) = user.get_mut(section) {
+            resolve(table.get_mut(name), folder);
+        }
+    }
+    if let Some(toml::Value::Table(vlm)) = user.get_mut("vlm")
+        && let Some(toml::Value::Table(tasks)) = vlm.get_mut("tasks")
+    {
+        for (_, task) in tasks.iter_mut() {
+            if let toml::Value::Table(task) = task {
+                resolve(task.get_mut("references_dir"), folder);
+            }
+        }
+    }
+}
+
 /// An empty path means "none".
 pub fn optional_dir(path: &Path) -> Option<&Path> {
     (!path.as_os_str().is_empty()).then_some(path)
@@ -405,6 +455,46 @@ mod tests {
         .unwrap();
         assert_eq!((c.vlm.combine_of("pusht"), c.vlm.combine_of("close_box")), (Combine::And, Combine::Or));
         assert_eq!(c.vlm.answer_wait_s, 120.0, "other [vlm] keys keep the default");
+    }
+
+    #[test]
+    fn relative_paths_of_a_file_are_relative_to_its_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("etc");
+        std::fs::create_dir(&folder).unwrap();
+        let path = folder.join("sentineld.toml");
+        std::fs::write(
+            &path,
+            "[tasks]\ndir = \"tasks\"\ncalibration_dir = \"../cal\"\n[recording]\ndir = \"/abs/rec\"\n\
+             [vlm]\nconfig = \"vlm.toml\"\nreferences_dir = \"refs\"\n[vlm.tasks.pusht]\nreferences_dir = \"p\"\n\
+             [vlm.tasks.close_box]\ncombine = \"and\"\n",
+        )
+        .unwrap();
+        let c = DaemonConfig::load(&path).unwrap();
+        assert_eq!(c.tasks.dir, folder.join("tasks"));
+        assert_eq!(c.tasks.calibration_dir, folder.join("../cal"));
+        assert_eq!(c.recording.dir, Path::new("/abs/rec"), "absolute paths are kept");
+        assert_eq!(c.vlm.config, folder.join("vlm.toml"));
+        assert_eq!(c.vlm.references_dir, folder.join("refs"));
+        assert_eq!(c.vlm.tasks["pusht"].references_dir.as_deref(), Some(folder.join("p").as_path()));
+        assert_eq!(c.vlm.tasks["close_box"].references_dir, None);
+
+        // Keys the file leaves out keep the built-in default, relative to the working
+        // directory; an empty path stays "none".
+        std::fs::write(&path, "[recording]\ndir = \"\"\n").unwrap();
+        let c = DaemonConfig::load(&path).unwrap();
+        let builtin = DaemonConfig::builtin();
+        assert_eq!(builtin.tasks.dir, Path::new("config/tasks"));
+        assert_eq!(c.tasks.dir, builtin.tasks.dir);
+        assert_eq!(c.tasks.calibration_dir, builtin.tasks.calibration_dir);
+        assert_eq!(c.recording.dir, Path::new(""));
+
+        // A file named relative to the working directory still resolves against its folder.
+        let relative = path.strip_prefix(std::env::current_dir().unwrap()).unwrap_or(&path);
+        std::fs::write(&path, "[tasks]\ndir = \"tasks\"\n").unwrap();
+        assert_eq!(DaemonConfig::load(relative).unwrap().tasks.dir, folder.join("tasks"));
+        // Text parsed without a file keeps its paths as written.
+        assert_eq!(DaemonConfig::parse("[tasks]\ndir = \"tasks\"", "t").unwrap().tasks.dir, Path::new("tasks"));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
@@ -24,21 +25,51 @@ struct Args {
     print_default_config: bool,
 }
 
-fn main() -> anyhow::Result<()> {
+/// Exit status of a configuration error (a bad file, key or value): nothing was started.
+const EXIT_CONFIG: u8 = 2;
+
+/// Errors end the daemon with one line on stderr (the cause chain joined by `: `, never a
+/// backtrace, whatever `RUST_BACKTRACE` says): exit status 2 for a configuration error, 1 for
+/// anything else.
+fn main() -> ExitCode {
     let args = Args::parse();
     if args.print_default_config {
         print!("{DEFAULT_CONFIG}");
-        return Ok(());
+        return ExitCode::SUCCESS;
     }
+    let config = match load_config(&args) {
+        Ok(config) => config,
+        Err(e) => {
+            // The message names the file (or `--prefix`) and the key.
+            eprintln!("sentineld: {e}");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    };
+    match serve(config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sentineld: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// The configuration `--config` (or the built-in default) and `--prefix` give.
+fn load_config(args: &Args) -> Result<DaemonConfig, sentineld::config::ConfigError> {
     let mut config = match &args.config {
-        Some(path) => DaemonConfig::load(path).with_context(|| format!("loading {}", path.display()))?,
+        Some(path) => DaemonConfig::load(path)?,
         None => DaemonConfig::builtin(),
     };
-    if let Some(prefix) = args.prefix {
-        let text = format!("[service]\nprefix = {}", toml::Value::String(prefix));
+    if let Some(prefix) = &args.prefix {
+        let text = format!("[service]\nprefix = {}", toml::Value::String(prefix.clone()));
         let overlay = DaemonConfig::parse(&text, "--prefix")?;
         config.service.prefix = overlay.service.prefix;
     }
+    Ok(config)
+}
+
+/// Sets up logging, the umask and the file-descriptor budget, then runs the daemon.
+fn serve(mut config: DaemonConfig) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .or_else(|_| tracing_subscriber::EnvFilter::try_new(&config.log.filter))
         .context("log filter")?;
@@ -46,14 +77,39 @@ fn main() -> anyhow::Result<()> {
     let ansi = std::io::stderr().is_terminal();
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).init();
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    warn_about_missing_folders(&config);
     // Nothing the daemon creates (iceoryx2's files and sockets before it sets their final
     // modes, recordings) is ever writable by group or others, nor readable by others.
     // SAFETY: umask has no preconditions and cannot fail.
     unsafe { libc::umask(0o027) };
     fit_clients_to_file_descriptors(&mut config)?;
     let signals = SignalFlags::install().context("installing signal handlers")?;
-    run(config, signals).context("sentineld")?;
+    run(config, signals)?;
     Ok(())
+}
+
+/// Warns when `tasks.dir` names no folder (its tasks then fall back to the built-in presets,
+/// silently otherwise), and tells where a missing `tasks.calibration_dir` is looked for.
+fn warn_about_missing_folders(config: &DaemonConfig) {
+    let cwd = std::env::current_dir().map(|d| d.display().to_string()).unwrap_or_default();
+    let tasks = &config.tasks.dir;
+    if !tasks.as_os_str().is_empty() && !tasks.is_dir() {
+        tracing::warn!(
+            tasks_dir = %tasks.display(),
+            working_dir = %cwd,
+            "tasks.dir does not exist: every task uses the built-in presets (pusht, close_box, push_chair) or \
+             the STAC defaults; relative paths are relative to the config file's folder (without --config: \
+             to the working directory)"
+        );
+    }
+    let calibrations = &config.tasks.calibration_dir;
+    if !calibrations.as_os_str().is_empty() && !calibrations.is_dir() {
+        tracing::info!(
+            calibration_dir = %calibrations.display(),
+            working_dir = %cwd,
+            "tasks.calibration_dir does not exist (yet): no task is calibrated until calibration files appear there"
+        );
+    }
 }
 
 /// Raises the soft `RLIMIT_NOFILE` to the hard limit, then lowers `service.max_clients` (and,

@@ -49,6 +49,9 @@ impl DaemonProcess {
             std::fs::create_dir_all(dir.path().join(sub))?;
         }
         std::fs::create_dir_all(recording).with_context(|| format!("creating {}", recording.display()))?;
+        // Absolute: relative paths in a sentineld config file are relative to the file's folder.
+        let recording =
+            &std::fs::canonicalize(recording).with_context(|| format!("locating {}", recording.display()))?;
         std::fs::write(dir.path().join("tasks").join(format!("{TASK}.toml")), task_toml(batch))?;
         let mut config = format!(
             "[service]\nprefix = \"{prefix}\"\ntick_ms = 50\n\n[tasks]\ndir = \"{}\"\ncalibration_dir = \"{}\"\nreload_poll_s = 0.5\n\n[recording]\ndir = \"{}\"\ntasks = [\"{TASK}\"]\n# Frames are published every step but not recorded: 150 kB a frame would make the\n# demo's episodes gigabytes.\nframes = false\n\n[log]\nfilter = \"warn\"\n",

@@ -15,7 +15,7 @@ use clap::{Parser, Subcommand};
 use sentinel_sim::demos::expert_episode;
 use sentinel_sim::env::PusherEnv;
 use sentinel_sim::expert::Side;
-use sentinel_sim::policy::{CHUNK_LEN, DEFAULT_WEIGHTS, DiffusionPolicy};
+use sentinel_sim::policy::{CHUNK_LEN, DiffusionPolicy};
 use sentinel_sim::rollout::unwatched_rollout;
 use sentinel_sim::split::Split;
 use sentinel_sim::{demo, train};
@@ -41,9 +41,11 @@ enum Command {
         /// Output folder: episodes, calibration.toml, plots, frame strips, demo.json.
         #[arg(long, value_name = "DIR", default_value = "sentinel-demo-out")]
         out: PathBuf,
-        /// Policy weights (safetensors).
-        #[arg(long, value_name = "FILE", default_value = DEFAULT_WEIGHTS)]
-        weights: PathBuf,
+        /// Policy weights (safetensors) [default: $SENTINEL_SIM_WEIGHTS, else the committed
+        /// sim/weights/pusher-policy.safetensors under the current folder or the repository
+        /// this executable was built in (its ../../)].
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
         /// Successful calibration episodes M (overrides --quick's).
         #[arg(long)]
         calibration: Option<usize>,
@@ -83,21 +85,23 @@ enum Command {
         /// Peak learning rate.
         #[arg(long, default_value_t = 1e-3)]
         lr: f64,
-        /// Where to write the weights.
-        #[arg(long, default_value = DEFAULT_WEIGHTS)]
-        weights: PathBuf,
-        /// Where to write loss.csv and loss.png.
-        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/weights"))]
-        report: PathBuf,
+        /// Where to write the weights [default: $SENTINEL_SIM_WEIGHTS, else
+        /// sim/weights/pusher-policy.safetensors in the first of the current folder and this
+        /// executable's ../../ that has a sim/weights folder].
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
+        /// Where to write loss.csv and loss.png [default: the weights' folder].
+        #[arg(long, value_name = "DIR")]
+        report: Option<PathBuf>,
     },
     /// The trained policy's success rate per split, rolled out without a daemon or camera.
     Policy {
         /// Starts per split (the demo's test starts).
         #[arg(long, default_value_t = 50)]
         episodes: u64,
-        /// Policy weights (safetensors).
-        #[arg(long, value_name = "FILE", default_value = DEFAULT_WEIGHTS)]
-        weights: PathBuf,
+        /// Policy weights (safetensors) [default: as for `demo`].
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
         /// Samples per query B.
         #[arg(long, default_value_t = 64)]
         batch: usize,
@@ -122,6 +126,51 @@ enum Command {
     },
 }
 
+/// The environment variable naming the policy weights file, checked first.
+const WEIGHTS_ENV: &str = "SENTINEL_SIM_WEIGHTS";
+
+/// The committed weights, relative to a repository root.
+const WEIGHTS_IN_REPO: &str = "sim/weights/pusher-policy.safetensors";
+
+/// The default `--weights`, resolved at run time: `$SENTINEL_SIM_WEIGHTS` when set, else
+/// [`WEIGHTS_IN_REPO`] under the current folder, else under this executable's `../../` (a
+/// cargo `target/<profile>/` inside the repository). With `existing`, the file must be there
+/// (to read it); without, its folder (to write it). The error names every place looked at.
+fn default_weights(existing: bool) -> Result<PathBuf> {
+    if let Some(path) = std::env::var_os(WEIGHTS_ENV) {
+        let path = PathBuf::from(path);
+        if existing && !path.is_file() {
+            anyhow::bail!("${WEIGHTS_ENV} = {}: no such file", path.display());
+        }
+        return Ok(path);
+    }
+    let mut candidates = Vec::new();
+    if let Ok(dir) = std::env::current_dir() {
+        candidates.push(dir.join(WEIGHTS_IN_REPO));
+    }
+    if let Some(root) = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.canonicalize().ok())
+        .and_then(|exe| exe.parent()?.parent()?.parent().map(PathBuf::from))
+    {
+        candidates.push(root.join(WEIGHTS_IN_REPO));
+    }
+    let found = candidates.iter().find(|p| if existing { p.is_file() } else { p.parent().is_some_and(|d| d.is_dir()) });
+    match found {
+        Some(path) => Ok(path.clone()),
+        None => {
+            let looked: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+            anyhow::bail!(
+                "no policy weights {}: ${WEIGHTS_ENV} is unset and {} {}; pass --weights FILE or set \
+                 ${WEIGHTS_ENV} (`sentinel-sim train` writes them)",
+                if existing { "found" } else { "folder found to write into" },
+                looked.join(" and "),
+                if existing { "do not exist" } else { "have no existing folder" }
+            )
+        }
+    }
+}
+
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
@@ -135,6 +184,10 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo { quick, json, out, weights, calibration, test, batch, delta, vlm } => {
+            let weights = match weights {
+                Some(w) => w,
+                None => default_weights(true)?,
+            };
             let mut cfg = demo::DemoConfig::new(quick, weights, out, json);
             cfg.calibration = calibration.unwrap_or(cfg.calibration);
             cfg.test = test.unwrap_or(cfg.test);
@@ -144,6 +197,14 @@ fn run(cli: Cli) -> Result<()> {
             demo::run(&cfg)?;
         }
         Command::Train { seed, demos, demo_noise, steps, batch, lr, weights, report } => {
+            let weights = match weights {
+                Some(w) => w,
+                None => default_weights(false)?,
+            };
+            let report = match report {
+                Some(r) => r,
+                None => weights.parent().map(PathBuf::from).unwrap_or_default(),
+            };
             let cfg = train::TrainConfig { seed, demos, demo_noise, steps, batch, lr, weights, report_dir: report };
             let loss = train::train(&cfg)?;
             println!("final loss {loss:.5}");
@@ -157,6 +218,10 @@ fn run(cli: Cli) -> Result<()> {
                 Some(name) => {
                     vec![Split::from_name(&name).with_context(|| format!("--split: unknown split {name:?}"))?]
                 }
+            };
+            let weights = match weights {
+                Some(w) => w,
+                None => default_weights(true)?,
             };
             let mut policy = DiffusionPolicy::load(&weights, 0)
                 .with_context(|| format!("loading the policy weights {}", weights.display()))?

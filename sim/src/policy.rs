@@ -224,7 +224,8 @@ pub struct DiffusionPolicy {
     temb: Vec<f32>,
 }
 
-/// The committed weights.
+/// The committed weights, as a path of the machine this crate was built on (for tests; the
+/// `sentinel-sim` binary resolves its default `--weights` at run time instead).
 pub const DEFAULT_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/pusher-policy.safetensors");
 
 impl DiffusionPolicy {

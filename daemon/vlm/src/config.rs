@@ -61,6 +61,15 @@ pub enum ProviderKind {
 }
 
 impl ProviderKind {
+    /// The most images the API documents per request, if it documents a limit that a video
+    /// can reach: Anthropic Messages takes at most 100.
+    pub fn max_images_per_request(self) -> Option<usize> {
+        match self {
+            ProviderKind::Anthropic => Some(100),
+            ProviderKind::Openai | ProviderKind::OpenaiCompatible | ProviderKind::Gemini => None,
+        }
+    }
+
     /// The API root used when `base_url` is not set.
     pub fn default_base_url(self) -> Option<&'static str> {
         match self {
@@ -121,9 +130,11 @@ pub struct ProviderConfig {
     /// OpenAI image detail; unset leaves the server's default.
     #[serde(default)]
     pub detail: Option<ImageDetail>,
-    /// Sampling temperature (0: as deterministic as the API allows).
-    #[serde(default)]
-    pub temperature: f64,
+    /// Sampling temperature (0: as deterministic as the API allows; the default). `None`
+    /// (`temperature = "unset"` in TOML) sends no temperature field, for models that refuse
+    /// one (OpenAI's reasoning models).
+    #[serde(default = "default_temperature", with = "temperature_field")]
+    pub temperature: Option<f64>,
     /// The most tokens an answer may have.
     #[serde(default = "default_max_tokens")]
     pub max_tokens: u32,
@@ -136,6 +147,43 @@ pub struct ProviderConfig {
     /// Where Gemini's key goes.
     #[serde(default = "default_gemini_key_in")]
     pub gemini_key_in: GeminiKeyIn,
+}
+
+fn default_temperature() -> Option<f64> {
+    Some(0.0)
+}
+
+/// `temperature`: a number, or the string `"unset"` for none.
+mod temperature_field {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    /// The word that leaves the temperature out of requests.
+    pub(super) const UNSET: &str = "unset";
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(untagged)]
+    enum Field {
+        Number(f64),
+        Word(String),
+    }
+
+    pub(super) fn serialize<S: Serializer>(value: &Option<f64>, serializer: S) -> Result<S::Ok, S::Error> {
+        match value {
+            Some(t) => Field::Number(*t),
+            None => Field::Word(UNSET.to_owned()),
+        }
+        .serialize(serializer)
+    }
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Option<f64>, D::Error> {
+        match Field::deserialize(deserializer) {
+            Ok(Field::Number(t)) => Ok(Some(t)),
+            Ok(Field::Word(w)) if w == UNSET => Ok(None),
+            _ => Err(serde::de::Error::custom(format!(
+                "temperature must be a number in [0, 2] or \"{UNSET}\" (sends none)"
+            ))),
+        }
+    }
 }
 
 fn default_max_tokens() -> u32 {
@@ -305,6 +353,33 @@ impl VlmConfig {
         self.tasks.get(name).unwrap_or(&self.task)
     }
 
+    /// The settings task `name` runs with: [`task_settings`](Self::task_settings) with
+    /// `max_frames` and `max_reference_frames` bounded so that no request holds more images
+    /// than the provider takes ([`ProviderKind::max_images_per_request`]). Within a limit `L`,
+    /// 0 ("no limit") means `L`; when the task's prompts also send reference frames and the
+    /// two limits add up to more than `L`, the video keeps at least `L / 2` (Anthropic: 50)
+    /// and the references get the rest.
+    pub fn task_for(&self, name: &str) -> TaskVlmConfig {
+        let mut task = self.task_settings(name).clone();
+        let Some(limit) = self.provider.kind.max_images_per_request() else { return task };
+        let bound = |n: usize| if n == 0 { limit } else { n.min(limit) };
+        let (mut video, mut references) = (bound(task.max_frames), bound(task.max_reference_frames));
+        let sends_references = task.variants.iter().any(|v| v.needs_success_video() || v.needs_goal_images());
+        if sends_references && video + references > limit {
+            let half = limit / 2;
+            if references <= half {
+                video = limit - references;
+            } else if video <= limit - half {
+                references = limit - video;
+            } else {
+                (video, references) = (limit - half, half);
+            }
+        }
+        task.max_frames = video;
+        task.max_reference_frames = references;
+        task
+    }
+
     /// Checks every value; the error names the key.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let p = &self.provider;
@@ -341,8 +416,10 @@ impl VlmConfig {
         if p.detail.is_some() && !matches!(p.kind, ProviderKind::Openai | ProviderKind::OpenaiCompatible) {
             return Err(ConfigError::new("provider.detail", "applies to the Chat Completions API only"));
         }
-        if !(p.temperature.is_finite() && (0.0..=2.0).contains(&p.temperature)) {
-            return Err(ConfigError::new("provider.temperature", "must be in [0, 2]"));
+        if let Some(t) = p.temperature
+            && !(t.is_finite() && (0.0..=2.0).contains(&t))
+        {
+            return Err(ConfigError::new("provider.temperature", "must be in [0, 2] (or \"unset\": none sent)"));
         }
         if p.max_tokens == 0 {
             return Err(ConfigError::new("provider.max_tokens", "must be at least 1"));
@@ -447,7 +524,7 @@ mod tests {
     #[test]
     fn minimal_config_takes_the_papers_defaults() {
         let c = VlmConfig::from_toml_str(MINIMAL).unwrap();
-        assert_eq!(c.provider.temperature, 0.0);
+        assert_eq!(c.provider.temperature, Some(0.0));
         assert_eq!(c.provider.max_tokens, 1000);
         assert_eq!(c.provider.base_url(), "https://api.openai.com/v1");
         assert_eq!(c.task.schedule, Schedule::Fractions(vec![0.5, 1.0]));
@@ -501,6 +578,37 @@ mod tests {
         assert!(e.contains("variant"), "{e}");
         let e = error_of(&format!("{MINIMAL}[task]\nvariants = [\"video\"]\n"));
         assert!(e.contains("video"), "{e}");
+    }
+
+    #[test]
+    fn temperature_can_be_unset() {
+        // `temperature` belongs to [provider], which MINIMAL ends with.
+        let c = VlmConfig::from_toml_str(&format!("{MINIMAL}temperature = \"unset\"\n")).unwrap();
+        assert_eq!(c.provider.temperature, None);
+        let c = VlmConfig::from_toml_str(&format!("{MINIMAL}temperature = 0.7\n")).unwrap();
+        assert_eq!(c.provider.temperature, Some(0.7));
+        let e = error_of(&format!("{MINIMAL}temperature = \"none\"\n"));
+        assert!(e.contains("temperature") && e.contains("unset"), "{e}");
+        assert!(error_of(&format!("{MINIMAL}temperature = 3.0\n")).contains("provider.temperature"));
+    }
+
+    #[test]
+    fn anthropic_frames_are_bounded_by_its_image_limit() {
+        let anthropic = "[provider]\nkind = \"anthropic\"\nmodel = \"claude\"\napi_key_env = \"K\"\n";
+        let c = VlmConfig::from_toml_str(&format!("{anthropic}[task]\nmax_frames = 0\n")).unwrap();
+        assert_eq!(c.task_for("pusht").max_frames, 100);
+        let text = format!(
+            "{anthropic}[task]\nmax_frames = 0\nmax_reference_frames = 0\n\
+             variants = [\"video_qa\", \"video_qa_success_video\"]\n"
+        );
+        let t = VlmConfig::from_toml_str(&text).unwrap().task_for("pusht");
+        assert_eq!((t.max_frames, t.max_reference_frames), (50, 50));
+        let text = format!("{anthropic}[task]\nmax_frames = 90\nvariants = [\"video_qa_goal_images\"]\n");
+        let t = VlmConfig::from_toml_str(&text).unwrap().task_for("pusht");
+        assert_eq!((t.max_frames, t.max_reference_frames), (84, 16));
+        // Other providers document no limit a video reaches: 0 stays "all".
+        let c = VlmConfig::from_toml_str(&format!("{MINIMAL}[task]\nmax_frames = 0\n")).unwrap();
+        assert_eq!(c.task_for("pusht").max_frames, 0);
     }
 
     #[test]

@@ -64,7 +64,7 @@ impl VlmMonitor {
 
     /// Starts monitoring an episode. Fails when the episode lacks what the task's prompts need.
     pub fn begin(&self, info: EpisodeInfo) -> Result<VlmEpisode, VlmError> {
-        let task = self.shared.config.task_settings(&info.task).clone();
+        let task = self.shared.config.task_for(&info.task);
         info.validate(&task)?;
         let stride = info.stride(&task);
         let episode = EpisodeShared {

@@ -37,7 +37,7 @@ pub fn ask_once_with_key(
     at_s: Option<f64>,
 ) -> Result<VlmQueryRecord, VlmError> {
     config.validate()?;
-    let task = config.task_settings(&info.task);
+    let task = &config.task_for(&info.task);
     info.validate(task)?;
     let newest = frames.last().ok_or(VlmError::Episode { field: "frames", message: "holds no frame".into() })?;
     let step = match at_s {

@@ -102,3 +102,15 @@ fn refuses_an_episode_without_frames_naming_it() {
     assert!(err.contains("no frames") && err.contains("no-frames"), "{err}");
     assert_eq!(server.count(), 0);
 }
+
+#[test]
+fn a_missing_default_config_is_named_with_the_way_out() {
+    let tmp = tempfile::tempdir().unwrap();
+    let episode = tmp.path().join("ep");
+    recorded_episode(&episode);
+    // No --config, run where there is no config/vlm.toml.
+    let out = Command::new(env!("CARGO_BIN_EXE_sentinel-vlm")).arg(&episode).current_dir(tmp.path()).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("config/vlm.toml") && err.contains("--config FILE"), "{err}");
+}

@@ -110,6 +110,44 @@ fn anthropic_messages_request_and_answer() {
 }
 
 #[test]
+fn unset_temperature_is_not_sent() {
+    for (api, kind, model) in [
+        (Api::OpenAi, "openai", "o4-mini"),
+        (Api::Anthropic, "anthropic", "claude-sonnet-4-5"),
+        (Api::Gemini, "gemini", "gemini-2.5-pro"),
+    ] {
+        let mut expect = Expect::new(api, model, Some(KEY));
+        expect.temperature = None;
+        let server = MockServer::start(expect, |_| Reply::Answer(answer("Overall assessment: ok")));
+        let base = if api == Api::OpenAi { server.url("/v1") } else { server.url("") };
+        let mut config = make_config(kind, model, &base, "");
+        config.provider.temperature = None;
+        let record = ask_once_with_key(&config, key(), &info(ReferenceFrames::default()), &frames(), None).unwrap();
+        server.assert_no_problems();
+        assert_eq!(record.state, VlmState::Ok, "{kind}");
+        let body = &server.seen()[0].body;
+        assert!(body.get("temperature").is_none(), "{kind}: {body}");
+        assert!(body["generationConfig"].get("temperature").is_none(), "{kind}");
+    }
+}
+
+#[test]
+fn anthropic_gets_at_most_100_images_when_max_frames_is_0() {
+    let server = MockServer::start(Expect::new(Api::Anthropic, "claude-sonnet-4-5", Some(KEY)), |_| {
+        Reply::Answer(answer("Overall Assessment: ok"))
+    });
+    let config = make_config("anthropic", "claude-sonnet-4-5", &server.url(""), "[task]\nmax_frames = 0\n");
+    // 201 grid frames (steps 0, 8, ..., 1600): "no limit" would send them all.
+    let frames: Vec<StampedFrame> = (0..=200).map(|i| StampedFrame { step: i * 8, frame: red_blue_frame() }).collect();
+    let record = ask_once_with_key(&config, key(), &info(ReferenceFrames::default()), &frames, None).unwrap();
+    server.assert_no_problems();
+    assert_eq!(record.state, VlmState::Ok);
+    assert_eq!(server.seen()[0].images, 100);
+    assert_eq!(record.video_steps.len(), 100);
+    assert_eq!((record.video_steps[0], record.video_steps[99]), (0, 1600), "first and newest are kept");
+}
+
+#[test]
 fn gemini_generate_content_with_key_in_header_or_query() {
     for in_query in [false, true] {
         let mut expect = Expect::new(Api::Gemini, "gemini-2.5-pro", Some(KEY));
@@ -352,4 +390,13 @@ fn every_config_example_in_the_docs_is_valid() {
             panic!("docs/vlm.md example does not load: {error}\n{example}");
         }
     }
+}
+
+#[test]
+fn the_shipped_config_is_a_valid_keyless_local_server() {
+    let config = VlmConfig::from_toml_str(include_str!("../../../config/vlm.toml")).unwrap();
+    assert_eq!(config.provider.kind, sentinel_vlm::config::ProviderKind::OpenaiCompatible);
+    assert_eq!(config.provider.base_url(), "http://localhost:8000/v1");
+    assert_eq!(config.provider.api_key_env, None);
+    assert_eq!(config.provider.api_key().unwrap(), None);
 }

@@ -22,7 +22,9 @@ struct Args {
     /// Ask about the episode at this time in seconds (default: its last frame).
     #[arg(long, value_name = "SECONDS")]
     at: Option<f64>,
-    /// The VLM configuration (docs/vlm.md); the API key comes from the variable it names.
+    /// The VLM configuration (docs/vlm.md); the API key comes from the variable it names. The
+    /// default, relative to the current folder, is the shipped example: a local
+    /// OpenAI-compatible server at http://localhost:8000/v1 that needs no key.
     #[arg(long, value_name = "VLM.toml", default_value = "config/vlm.toml")]
     config: PathBuf,
     /// Successful recorded episodes of the task (episode folders inside), for the success-video
@@ -51,6 +53,14 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
+    if !args.config.exists() {
+        bail!(
+            "no VLM configuration at {} (relative to {}): give one with --config FILE \
+             (config/vlm.toml in the repository is an example; docs/vlm.md has others)",
+            args.config.display(),
+            std::env::current_dir().map(|d| d.display().to_string()).unwrap_or_else(|_| "the current folder".into())
+        );
+    }
     let config = VlmConfig::load(&args.config).with_context(|| format!("loading {}", args.config.display()))?;
     let episode = Episode::load(&args.episode).with_context(|| format!("loading {}", args.episode.display()))?;
     let meta = &episode.meta;

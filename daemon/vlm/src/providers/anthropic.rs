@@ -21,12 +21,14 @@ pub(super) fn build_call(provider: &ProviderConfig, prompt: &Prompt) -> HttpCall
             }),
         })
         .collect();
-    let body = json!({
+    let mut body = json!({
         "model": provider.model,
         "max_tokens": provider.max_tokens,
-        "temperature": provider.temperature,
         "messages": [{ "role": "user", "content": content }],
     });
+    if let Some(t) = provider.temperature {
+        body["temperature"] = json!(t);
+    }
     HttpCall {
         url: format!("{}/v1/messages", provider.base_url()),
         auth: Auth::Header("x-api-key"),

@@ -20,10 +20,13 @@ pub(super) fn build_call(provider: &ProviderConfig, prompt: &Prompt) -> HttpCall
             }),
         })
         .collect();
-    let body = json!({
+    let mut body = json!({
         "contents": [{ "role": "user", "parts": parts }],
-        "generationConfig": { "temperature": provider.temperature, "maxOutputTokens": provider.max_tokens },
+        "generationConfig": { "maxOutputTokens": provider.max_tokens },
     });
+    if let Some(t) = provider.temperature {
+        body["generationConfig"]["temperature"] = json!(t);
+    }
     // Model names may be given as "models/gemini-..." (as the API lists them) or bare.
     let model = provider.model.trim_start_matches("models/");
     HttpCall {

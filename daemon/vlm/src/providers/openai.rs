@@ -26,10 +26,12 @@ pub(super) fn build_call(provider: &ProviderConfig, prompt: &Prompt) -> HttpCall
     let mut body = json!({
         "model": provider.model,
         "messages": [{ "role": "user", "content": content }],
-        "temperature": provider.temperature,
         "n": 1,
         "stream": false,
     });
+    if let Some(t) = provider.temperature {
+        body["temperature"] = json!(t);
+    }
     let field = match provider.max_tokens_field {
         MaxTokensField::MaxTokens => "max_tokens",
         MaxTokensField::MaxCompletionTokens => "max_completion_tokens",

@@ -37,7 +37,8 @@ pub struct Expect {
     pub model: String,
     /// The key the server accepts; `None`: no auth header may be sent (a keyless local server).
     pub key: Option<String>,
-    pub temperature: f64,
+    /// `None`: the request must carry no temperature field.
+    pub temperature: Option<f64>,
     pub max_tokens: u64,
     /// (height, width) of every image.
     pub image_size: (usize, usize),
@@ -53,7 +54,7 @@ impl Expect {
             api,
             model: model.to_owned(),
             key: key.map(str::to_owned),
-            temperature: 0.0,
+            temperature: Some(0.0),
             max_tokens: 1000,
             image_size: (FRAME_H, FRAME_W),
             detail: None,
@@ -317,6 +318,10 @@ fn check(
     }
     let value: Value = serde_json::from_slice(body).map_err(|e| bad(format!("body is not JSON: {e}")))?;
     let number = |v: &Value, what: &str| v.as_f64().ok_or_else(|| bad(format!("`{what}` missing or not a number")));
+    let optional = |v: &Value, what: &str| match v {
+        Value::Null => Ok(None),
+        v => number(v, what).map(Some),
+    };
     let (content, temperature, max_tokens) = match expect.api {
         Api::OpenAi => {
             if value["model"] != expect.model.as_str() {
@@ -324,7 +329,7 @@ fn check(
             }
             (
                 user_content(&value["messages"])?,
-                number(&value["temperature"], "temperature")?,
+                optional(&value["temperature"], "temperature")?,
                 number(&value["max_tokens"], "max_tokens")?,
             )
         }
@@ -337,7 +342,7 @@ fn check(
             }
             (
                 user_content(&value["messages"])?,
-                number(&value["temperature"], "temperature")?,
+                optional(&value["temperature"], "temperature")?,
                 number(&value["max_tokens"], "max_tokens")?,
             )
         }
@@ -350,13 +355,13 @@ fn check(
             let config = &value["generationConfig"];
             (
                 parts,
-                number(&config["temperature"], "temperature")?,
+                optional(&config["temperature"], "temperature")?,
                 number(&config["maxOutputTokens"], "maxOutputTokens")?,
             )
         }
     };
     if temperature != expect.temperature {
-        return Err(bad(format!("temperature {temperature}")));
+        return Err(bad(format!("temperature {temperature:?}")));
     }
     if max_tokens != expect.max_tokens as f64 {
         return Err(bad(format!("max tokens {max_tokens}")));
@@ -411,6 +416,10 @@ fn check(
         };
         check_image(&jpeg_base64, expect.image_size).map_err(|why| bad(format!("image {images}: {why}")))?;
         images += 1;
+    }
+    // Anthropic Messages: "a maximum of 100 images per request".
+    if expect.api == Api::Anthropic && images > 100 {
+        return Err(bad(format!("{images} images: at most 100 images per request")));
     }
     if texts.is_empty() || !texts[0].contains("Overall assessment: {CHOICE: [ok, failure]}") {
         return Err(bad("the first part is not the prompt".into()));

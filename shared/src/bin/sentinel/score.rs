@@ -17,7 +17,8 @@ pub struct Args {
     /// The episode directory.
     pub episode: PathBuf,
     /// Print JSON instead of a table: {"queries", "distances": {"mmd", "kl_forward",
-    /// "kl_reverse"}, "scores": {same keys, cumulative}, "gamma", "bandwidth", "baselines"}.
+    /// "kl_reverse"}, "scores": {same keys, cumulative}, "gamma", "bandwidth", "baselines",
+    /// "settings"}.
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
@@ -25,13 +26,16 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
-    let setup = args.stac.resolve()?;
     let episode = Episode::load(&args.episode)?;
     if episode.queries == 0 {
         anyhow::bail!(
             "{}: no queries (Q = 0): the episode ended before its first check, nothing to score",
             args.episode.join(sentinel_core::episode::ACTIONS_FILE).display()
         );
+    }
+    let (setup, note) = args.stac.resolve_for_episode(&episode.meta, episode.batch)?;
+    if let Some(note) = note {
+        eprintln!("note: {note}");
     }
     setup.check_episode(&episode.meta).with_context(|| args.episode.display().to_string())?;
     let scores = EpisodeScorer::new()
@@ -61,6 +65,15 @@ pub fn run(args: Args) -> Result<ExitCode> {
             "gamma": scores.gamma,
             "bandwidth": scores.bandwidth,
             "baselines": baselines,
+            "settings": {
+                "task": setup.task.as_ref().map(|t| &t.name),
+                "task_from_episode": setup.from_episode,
+                "mmd_gamma": setup.stac.mmd_gamma.to_string(),
+                "kde_bandwidth": setup.stac.kde_bandwidth.to_string(),
+                "mask": setup.stac.mask,
+                "samples": setup.samples,
+                "seed": setup.seed,
+            },
         });
         if let Some(rows) = &scores.rows {
             out["rows"] = json!({
@@ -88,7 +101,8 @@ pub fn run(args: Args) -> Result<ExitCode> {
         meta.action_dim,
         meta.rate_hz
     );
-    outln!("settings: {}\n", setup.describe());
+    let defaults = if setup.task.is_none() { "no task preset, built-in defaults: " } else { "" };
+    outln!("settings: {defaults}{}\n", setup.describe());
     let mut t = Table::new([
         "query",
         "step",
@@ -103,29 +117,61 @@ pub fn run(args: Args) -> Result<ExitCode> {
         "bw",
     ]);
     let [mmd, klf, klr] = Detector::STAC;
+    let columns: Vec<Vec<String>> = [
+        &scores.values[&mmd],
+        &scores.values[&klf],
+        &scores.values[&klr],
+        &scores.scores[&mmd],
+        &scores.scores[&klf],
+        &scores.scores[&klr],
+        &scores.gamma,
+        &scores.bandwidth,
+    ]
+    .into_iter()
+    .map(|c| column(c.iter().copied()))
+    .collect();
     for q in 0..scores.queries {
-        let v = |d: &Detector| num(Some(scores.values[d][q]));
-        let s = |d: &Detector| num(Some(scores.scores[d][q]));
-        t.row(vec![
-            q.to_string(),
-            (q * meta.k).to_string(),
-            format!("{:.1}", meta.query_seconds(q)),
-            v(&mmd),
-            v(&klf),
-            v(&klr),
-            s(&mmd),
-            s(&klf),
-            s(&klr),
-            num(Some(scores.gamma[q])),
-            num(Some(scores.bandwidth[q])),
-        ]);
+        let mut row = vec![q.to_string(), (q * meta.k).to_string(), format!("{:.1}", meta.query_seconds(q))];
+        row.extend(columns.iter().map(|c| c[q].clone()));
+        t.row(row);
     }
     out!("{}", t.render());
     outln!("\nterminal cumulative scores:");
     let mut t = Table::new(["detector", "score"]);
-    for d in scores.scores.keys() {
-        t.row(vec![d.to_string(), num(scores.terminal(d))]);
+    let terminal: Vec<(String, Option<f64>)> =
+        scores.scores.keys().map(|d| (d.to_string(), scores.terminal(d))).collect();
+    let cells = column(terminal.iter().map(|(_, v)| v.unwrap_or(f64::NAN)));
+    for ((name, v), cell) in terminal.iter().zip(cells) {
+        t.row(vec![name.clone(), if v.is_some() { cell } else { num(None) }]);
     }
     out!("{}", t.render());
     Ok(ExitCode::SUCCESS)
+}
+
+/// One table column's cells, all in one format: 4 decimals when every finite nonzero value has
+/// `1e-3 <= |x| < 1e5`, else scientific with 4 significant digits (`2.790e-4`) for every value;
+/// exact zeros print `0`, infinities `inf`/`-inf`, NaN `nan`.
+fn column(values: impl Iterator<Item = f64> + Clone) -> Vec<String> {
+    let fixed = values.clone().filter(|x| x.is_finite() && *x != 0.0).all(|x| (1e-3..1e5).contains(&x.abs()));
+    values
+        .map(|x| match x {
+            0.0 => "0".into(),
+            x if x.is_nan() => "nan".into(),
+            x if x.is_infinite() => num(Some(x)),
+            x if fixed => format!("{x:.4}"),
+            x => format!("{x:.3e}"),
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::column;
+
+    #[test]
+    fn a_column_has_one_number_format() {
+        assert_eq!(column([0.0, 0.0072, 1.5].into_iter()), ["0", "0.0072", "1.5000"]);
+        assert_eq!(column([0.0, 2.79e-4, 0.0072].into_iter()), ["0", "2.790e-4", "7.200e-3"]);
+        assert_eq!(column([f64::INFINITY, 2e5].into_iter()), ["inf", "2.000e5"]);
+    }
 }

@@ -6,7 +6,7 @@ use anyhow::{Result, bail};
 use sentinel_core::episode::EpisodeMeta;
 use sentinel_core::score::ScoreOptions;
 use sentinel_core::stac::{BandwidthRule, GammaRule};
-use sentinel_core::task::{TaskConfig, TaskStac};
+use sentinel_core::task::{TaskConfig, TaskError, TaskStac};
 
 /// Flags that choose how episodes are scored. Flags override the task file's values.
 #[derive(Debug, Clone, clap::Args)]
@@ -40,6 +40,8 @@ pub struct StacArgs {
 pub struct Setup {
     /// The task file or preset, if one was named.
     pub task: Option<TaskConfig>,
+    /// Whether the task is the preset named by the scored episode (no `--task`/`--config`).
+    pub from_episode: bool,
     /// The STAC settings written to calibration files.
     pub stac: TaskStac,
     /// Samples compared per query, when fixed.
@@ -56,6 +58,47 @@ impl StacArgs {
             (None, Some(path)) => Some(TaskConfig::load(path)?),
             (None, None) => None,
         };
+        self.resolve_with(task, false)
+    }
+
+    /// Resolves the settings for scoring one episode: `--task` or `--config` when given, else
+    /// the preset named by the episode's `task` when there is one and it has the episode's
+    /// (h, k, action_dim), else the built-in defaults; flags override either way. An episode's
+    /// preset whose `batch` exceeds the `stored` samples per query compares all of them (unless
+    /// `--samples` says otherwise). The note says what of the episode's preset was not used.
+    pub fn resolve_for_episode(&self, meta: &EpisodeMeta, stored: usize) -> Result<(Setup, Option<String>)> {
+        if self.task.is_some() || self.config.is_some() {
+            return Ok((self.resolve()?, None));
+        }
+        let preset = match TaskConfig::preset(&meta.task) {
+            Ok(preset) => preset,
+            Err(TaskError::UnknownPreset { .. }) => return Ok((self.resolve_with(None, false)?, None)),
+            Err(e) => return Err(e.into()),
+        };
+        let (want, got) = ((preset.h, preset.k, preset.action_dim), (meta.h, meta.k, meta.action_dim));
+        if want != got {
+            let note = format!(
+                "episode.json names task {:?}, but its (h, k, action_dim) = {got:?} are not the preset's {want:?}: \
+                 using the built-in defaults",
+                meta.task
+            );
+            return Ok((self.resolve_with(None, false)?, Some(note)));
+        }
+        let mut note = None;
+        let mut setup = self.resolve_with(Some(preset), true)?;
+        if self.samples.is_none()
+            && let Some(b) = setup.samples.filter(|&b| b > stored)
+        {
+            note = Some(format!(
+                "task {:?} compares {b} samples per query, the episode stores {stored}: comparing all of them",
+                meta.task
+            ));
+            setup.samples = None;
+        }
+        Ok((setup, note))
+    }
+
+    fn resolve_with(&self, task: Option<TaskConfig>, from_episode: bool) -> Result<Setup> {
         let mut stac = task.as_ref().map(|t| t.stac.clone()).unwrap_or_default();
         if let Some(g) = self.mmd_gamma {
             stac.mmd_gamma = g;
@@ -76,14 +119,20 @@ impl StacArgs {
         if samples == Some(0) {
             bail!("--samples must be at least 1");
         }
-        Ok(Setup { task, stac, samples, seed: self.seed })
+        Ok(Setup { task, from_episode, stac, samples, seed: self.seed })
     }
 }
 
 impl Setup {
     /// A setup from a calibration file's recorded settings.
     pub fn from_calibration(file: &sentinel_core::calibration::CalibrationFile) -> Self {
-        Setup { task: None, stac: file.stac.clone(), samples: file.samples, seed: file.seed.unwrap_or(0) }
+        Setup {
+            task: None,
+            from_episode: false,
+            stac: file.stac.clone(),
+            samples: file.samples,
+            seed: file.seed.unwrap_or(0),
+        }
     }
 
     /// The scoring options.
@@ -117,7 +166,11 @@ impl Setup {
             Some(b) => format!("{b} samples per query (seed {})", self.seed),
             None => "all stored samples".into(),
         };
-        let task = self.task.as_ref().map(|t| format!("task {}, ", t.name)).unwrap_or_default();
+        let task = match &self.task {
+            Some(t) if self.from_episode => format!("task {} (the preset named by episode.json), ", t.name),
+            Some(t) => format!("task {}, ", t.name),
+            None => String::new(),
+        };
         format!(
             "{task}mmd_gamma = {}, kde_bandwidth = {}, mask = {mask}, {samples}",
             self.stac.mmd_gamma, self.stac.kde_bandwidth

@@ -1,0 +1,100 @@
+//! How `sentineld` reports a bad configuration: one clean message naming the key and the file,
+//! exit status 2, no backtrace even with `RUST_BACKTRACE=1` (none of these daemons gets as far
+//! as creating a service); and how it reads relative paths of its config file.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn sentineld_with(config: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sentineld"))
+        .arg("--config")
+        .arg(config)
+        .env("RUST_BACKTRACE", "1")
+        .env("RUST_LIB_BACKTRACE", "1")
+        .output()
+        .expect("sentineld runs")
+}
+
+fn assert_one_clean_error(out: &Output, key: &str, file: &Path) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(2), "configuration errors exit with 2: {err}");
+    assert!(err.starts_with("sentineld: "), "{err}");
+    assert_eq!(err.matches(key).count(), 1, "the key is named once: {err}");
+    assert!(err.contains(&file.display().to_string()), "the file is named: {err}");
+    assert!(!err.contains("backtrace") && !err.contains("Caused by") && !err.contains(" at "), "{err}");
+    assert!(err.trim_end().lines().count() <= 2, "one message, not a report: {err}");
+    err
+}
+
+#[test]
+fn an_unknown_key_is_named_once_without_a_backtrace() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sentineld.toml");
+    std::fs::write(&path, "[service]\nmax_clientz = 3\n").unwrap();
+    let err = assert_one_clean_error(&sentineld_with(&path), "max_clientz", &path);
+    assert!(err.contains("unknown field"), "{err}");
+}
+
+#[test]
+fn an_out_of_range_value_is_named_without_a_backtrace() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sentineld.toml");
+    std::fs::write(&path, "[limits]\nmax_batch = 0\n").unwrap();
+    assert_one_clean_error(&sentineld_with(&path), "limits.max_batch", &path);
+}
+
+#[test]
+fn a_missing_file_is_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("absent.toml");
+    let out = sentineld_with(&path);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("cannot read") && err.contains(&path.display().to_string()), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+}
+
+#[test]
+fn a_missing_tasks_dir_is_resolved_against_the_config_file_and_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = common::unique_prefix("tasksdir");
+    let path = dir.path().join("sentineld.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\n[tasks]\ndir = \"no-such-tasks\"\ncalibration_dir = \"\"\n\
+             [log]\nfilter = \"sentineld=info\"\n"
+        ),
+    )
+    .unwrap();
+    let log_path = dir.path().join("sentineld.log");
+    // Started from another working directory: the path is the config file's folder's.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sentineld"))
+        .arg("--config")
+        .arg(&path)
+        .current_dir(std::env::temp_dir())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let log = loop {
+        let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+        if log.contains("sentineld ready") || child.try_wait().unwrap().is_some() || Instant::now() > deadline {
+            break log;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    // SAFETY: kill has no memory preconditions; the pid is our own child's, not yet reaped.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = child.wait().unwrap();
+    assert!(log.contains("sentineld ready"), "{log}");
+    let warning = log.lines().find(|l| l.contains("tasks.dir does not exist")).unwrap_or_else(|| panic!("{log}"));
+    assert!(warning.contains("WARN"), "{warning}");
+    let expected = dir.path().join("no-such-tasks");
+    assert!(warning.contains(&expected.display().to_string()), "names the resolved path: {warning}");
+    assert!(status.success(), "{status}");
+}
