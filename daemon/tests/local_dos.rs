@@ -163,12 +163,19 @@ fn scenario_in_private_namespace() {
     let Ok(outer) = std::env::var(INNER_ENV) else { return };
     // Never mount over the host's /dev/shm and /tmp.
     assert_ne!(mount_namespace(), outer, "not in a private mount namespace");
+    // Read the binaries first: the checkout (and so target/) may itself live under /tmp, which
+    // the private tmpfs below hides.
+    let daemon_bin = fs::read(std::env::var("SENTINELD_UNDER_TEST").unwrap()).unwrap();
+    let test_bin = fs::read("/proc/self/exe").unwrap();
     mount_tmpfs("/dev/shm");
     mount_tmpfs("/tmp");
     fs::create_dir_all(BIN).unwrap();
     fs::set_permissions(BIN, fs::Permissions::from_mode(0o755)).unwrap();
-    fs::copy(std::env::var("SENTINELD_UNDER_TEST").unwrap(), Path::new(BIN).join("sentineld")).unwrap();
-    fs::copy(std::env::current_exe().unwrap(), Path::new(BIN).join("tests")).unwrap();
+    for (name, bytes) in [("sentineld", &daemon_bin), ("tests", &test_bin)] {
+        let path = Path::new(BIN).join(name);
+        fs::write(&path, bytes).unwrap();
+        fs::set_permissions(&path, fs::Permissions::from_mode(0o755)).unwrap();
+    }
     let work = PathBuf::from("/tmp/local-dos");
     fs::create_dir_all(&work).unwrap();
     fs::set_permissions(&work, fs::Permissions::from_mode(0o755)).unwrap();
