@@ -261,16 +261,7 @@ impl RawClient {
     pub fn control(&self, mut request: ControlRequest) -> ControlResponse {
         request.set_node_id(self.node.id().value());
         request.pid = std::process::id();
-        let pending = self.control.send_copy(request).unwrap();
-        self.wake.notify().unwrap();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        loop {
-            if let Some(r) = pending.receive().unwrap() {
-                return *r.payload();
-            }
-            assert!(Instant::now() < deadline, "no control answer");
-            std::thread::sleep(Duration::from_micros(200));
-        }
+        self.control_as_is(request)
     }
 
     /// This client's node id.
