@@ -311,6 +311,15 @@ impl Recording {
     /// Hands the current block to the writer and takes an empty one; false when the writer
     /// is behind by every block (the recording then fails).
     fn flush(&mut self) -> bool {
+        if self.current.as_ref().is_some_and(|b| b.is_empty()) {
+            return true;
+        }
+        self.hand_over() && self.take_free_block()
+    }
+
+    /// Hands the current block (if it holds anything) to the writer; false when the writer's
+    /// queue is full or gone (the recording then fails).
+    fn hand_over(&mut self) -> bool {
         let Some(block) = self.current.take() else { return false };
         if block.is_empty() {
             self.current = Some(block);
@@ -327,6 +336,12 @@ impl Recording {
                 return false;
             }
         }
+        true
+    }
+
+    /// Takes an empty block for the next queries; false when the writer is behind by every
+    /// block (the recording then fails).
+    fn take_free_block(&mut self) -> bool {
         let free = lock(&self.pool).pop();
         match free {
             Some(block) => {
@@ -406,8 +421,10 @@ impl Recording {
         if std::mem::replace(&mut self.finished, true) {
             return;
         }
+        // The last block needs no empty one after it: a writer still busy with the others
+        // (a slow disk) finishes them all before it reads the Finish.
         if self.failure.is_none() {
-            self.flush();
+            self.hand_over();
         }
         let msg = Msg::Finish { key: self.key, success, aborted, failure: self.failure.clone(), vlm };
         // Blocking: the queue only fills when the disk is far behind; an END must not be lost.
@@ -808,18 +825,29 @@ mod tests {
             assert_eq!(behind.failed(), q == per_block, "query {q}");
         }
         behind.finish(None, false, None);
-        drop(taken);
-        assert_eq!(recorder.shutdown(), 1);
+        // A writer behind by every block when the last one is handed over: that last block
+        // needs no empty one after it, so the recording is saved.
+        let last = tmp.path().join("t").join("last");
+        let mut closing = recorder.open(3, last.clone(), EpisodeMeta::new("t", 4, 2, 3, 10.0), 8).unwrap();
+        let taken_too: Vec<Block> = lock(&closing.pool).drain(..).collect();
+        for _ in 0..per_block {
+            closing.push_query(&[0.25; 96], None, &[]);
+        }
+        assert!(!closing.failed());
+        closing.finish(Some(false), false, None);
+        drop((taken, taken_too));
+        assert_eq!(recorder.shutdown(), 2);
+        assert_eq!(sentinel_core::episode::Episode::load(&last).unwrap().queries, per_block);
         assert!(!lost.exists());
-        assert_eq!(std::fs::read_dir(tmp.path().join("t")).unwrap().count(), 1, "no partial folder left");
+        assert_eq!(std::fs::read_dir(tmp.path().join("t")).unwrap().count(), 2, "no partial folder left");
         let ep = sentinel_core::episode::Episode::load(&dir).unwrap();
         assert_eq!((ep.queries, ep.meta.success, ep.frames.as_ref().unwrap().len()), (100, Some(true), 100));
         assert_eq!(ep.query_batch(99)[0], 99.0);
         assert_eq!(ep.executed_chunk(57).unwrap()[0], 57.0);
         let stats = recorder.stats();
-        assert_eq!((stats.recordings_written, stats.failures, stats.open_recordings), (1, 1, 0));
+        assert_eq!((stats.recordings_written, stats.failures, stats.open_recordings), (2, 1, 0));
         assert!(stats.last_error.as_deref().is_some_and(|e| e.contains("behind")), "{stats:?}");
-        assert_eq!(stats.disk_bytes, dir_bytes(&dir), "{stats:?}");
+        assert_eq!(stats.disk_bytes, dir_bytes(&dir) + dir_bytes(&last), "{stats:?}");
         assert!(stats.bytes_written >= 100 * 4 * (96 + 12), "{stats:?}");
     }
 }
