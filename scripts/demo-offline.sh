@@ -13,7 +13,7 @@ out="examples-out"
 
 python="$(scripts/python-env.sh)"
 echo "== building sentinel (release)"
-cargo build --release --quiet -p sentinel-core --bin sentinel
+cargo build --release --quiet -p sentinel-cli --no-default-features --bin sentinel
 sentinel="${CARGO_TARGET_DIR:-$root/target}/release/sentinel"
 
 echo "== generating synthetic $task episodes"

@@ -18,7 +18,8 @@ quick=0
 
 echo
 echo "== live: building sentineld, the sentinel CLI and the synthetic policy (release)"
-cargo build --release --quiet -p sentineld -p sentinel-core --bins
+cargo build --release --quiet -p sentineld --bins
+cargo build --release --quiet -p sentinel-cli --no-default-features --bins
 cargo build --release --quiet -p sentinel-client --example synthetic_policy
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 out="$root/examples-out/live"

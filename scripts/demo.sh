@@ -14,7 +14,7 @@ cd "$root"
 command -v cargo >/dev/null || { echo "demo: cargo (Rust toolchain) not found" >&2; exit 1; }
 "$root/scripts/fetch-mujoco.sh"
 echo "== building sentineld, the sentinel CLI and sentinel-sim (release)"
-cargo build --release --quiet -p sentineld -p sentinel-sim -p sentinel-core --bins
+cargo build --release --quiet -p sentineld -p sentinel-sim -p sentinel-cli --bins
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 out="$root/examples-out/demo"
 mkdir -p "$out"

@@ -9,8 +9,10 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
 python="${PYTHON:-python3}"
-# Pinned versions with CPython 3.11 wheels (maturin builds the client-py extension).
-pins=(numpy==2.3.5 scikit-learn==1.7.2 pytest==8.4.2 maturin==1.16.0)
+# Pinned versions with CPython 3.11 wheels (maturin builds the client-py extension; iceoryx2 is
+# the official bindings docs/examples/python_ctypes_client.py is written against;
+# prometheus_client parses the daemon's metrics in client-py/tests/test_metrics_scrape.py).
+pins=(numpy==2.3.5 scikit-learn==1.7.2 pytest==8.4.2 maturin==1.16.0 iceoryx2==0.10.0 prometheus_client==0.26.0)
 stamp="$venv/.sentinel-pins"
 want="${pins[*]}"
 

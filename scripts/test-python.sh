@@ -4,7 +4,9 @@
 # client-py/tests (the Python client against a real sentineld and the NumPy reference) and
 # tests/python (the offline tools against NumPy).
 #   scripts/test-python.sh                   # everything
-#   scripts/test-python.sh -k offline -x     # extra arguments go to pytest
+#   scripts/test-python.sh -k offline -x     # extra arguments go to pytest (and skip the wheel)
+# A full run ends with scripts/test-wheel.sh: the release wheel built, installed into a fresh
+# virtualenv with numpy, and smoke-tested (SENTINEL_SKIP_WHEEL=1 skips it).
 # SENTINEL_PY_PROFILE=release builds the extension optimised (default: dev, sharing
 # target/debug with cargo test). SENTINELD_BIN / SENTINEL_BIN point the tests at other binaries.
 set -euo pipefail
@@ -15,7 +17,7 @@ python="$("$root/scripts/python-env.sh" | tail -n 1)"
 venv="$root/.venv"
 
 if [[ -z "${SENTINELD_BIN:-}" || -z "${SENTINEL_BIN:-}" ]]; then
-    cargo build --quiet -p sentineld --bin sentineld -p sentinel-core --bin sentinel
+    cargo build --quiet -p sentineld --bin sentineld -p sentinel-cli --bin sentinel
 fi
 
 profile="${SENTINEL_PY_PROFILE:-dev}"
@@ -27,4 +29,11 @@ flags=()
 
 suites=(client-py/tests)
 [[ -d tests/python ]] && suites+=(tests/python)
-exec "$python" -m pytest "${suites[@]}" "$@"
+"$python" -m pytest "${suites[@]}" "$@"
+
+# The installable wheel, built, installed into a fresh virtualenv and smoke-tested there
+# (scripts/test-wheel.sh). Only for a full run: not with pytest arguments, nor with
+# SENTINEL_SKIP_WHEEL=1.
+if [[ $# -eq 0 && "${SENTINEL_SKIP_WHEEL:-0}" != 1 ]]; then
+    "$root/scripts/test-wheel.sh"
+fi

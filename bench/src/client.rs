@@ -156,7 +156,14 @@ pub fn run_client_process(plan_path: &std::path::Path) -> Result<()> {
     };
     let geometry = config.geometry()?;
     let workspaces = if plan.in_process {
-        (0..plan.episodes).map(|_| StacWorkspace::new(geometry.clone(), config.batch)).collect()
+        // One thread, as the daemon computes by default (`[compute] threads = 1`).
+        (0..plan.episodes)
+            .map(|_| {
+                let mut ws = StacWorkspace::new(geometry.clone(), config.batch);
+                ws.set_parallel(false);
+                ws
+            })
+            .collect()
     } else {
         Vec::new()
     };

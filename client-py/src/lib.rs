@@ -26,6 +26,10 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(offline::score_episode, m)?)?;
     m.add_function(wrap_pyfunction!(offline::task_preset, m)?)?;
     m.add_function(wrap_pyfunction!(online::daemon_status, m)?)?;
+    m.add_function(wrap_pyfunction!(online::daemon_status_detail, m)?)?;
+    // The package version is the crate's (the workspace version, which maturin also writes
+    // into the wheel's metadata): one source.
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("PROTOCOL_VERSION", sentinel_client::wire::PROTOCOL_VERSION)?;
     m.add("MAX_DETECTORS", sentinel_client::wire::MAX_DETECTORS)?;
     m.add("DETECTOR_NAMES", sentinel_client::wire::detector::FIXED_NAMES.to_vec())?;

@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 use numpy::{PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use sentinel_client::{CheckBuffer, ClientError, ConnectOptions, Episode, EpisodeSpec, Monitor, Verdict, query_status};
+use sentinel_client::{
+    CheckBuffer, ClientError, ConnectOptions, Episode, EpisodeSpec, Monitor, Verdict, query_status, query_status_detail,
+};
 
 use crate::errors::{SentinelError, client_error, invalid};
 use crate::loan::Loan;
@@ -83,6 +85,7 @@ impl NativeMonitor {
         Ok(NativeEpisode {
             id: episode.id(),
             uncalibrated: episode.uncalibrated(),
+            uncalibrated_reason: episode.uncalibrated_reason().map(str::to_owned),
             inner: Mutex::new(episode),
             monitor,
             spec,
@@ -146,6 +149,7 @@ pub struct NativeEpisode {
     spec: EpisodeSpec,
     id: u64,
     uncalibrated: bool,
+    uncalibrated_reason: Option<String>,
 }
 
 impl NativeEpisode {
@@ -206,6 +210,55 @@ impl NativeEpisode {
         let buffer = loan.take(py)?;
         let verdict = py.detach(|| lock(&self.inner).check(buffer)).map_err(client_error)?;
         verdict_dict(py, &verdict)
+    }
+
+    /// Sends the loaned request (ending the loan) and returns once it is published; the
+    /// previous submitted query's verdict, if it was not collected, is waited for first and
+    /// returned (GIL released).
+    fn submit<'py>(&self, py: Python<'py>, loan: &Bound<'py, Loan>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let loan = loan.get();
+        if loan.episode_id != self.id {
+            return Err(invalid(format!(
+                "the loan was made for episode {:#x}, not this episode {:#x}",
+                loan.episode_id, self.id
+            )));
+        }
+        let buffer = loan.take(py)?;
+        let previous = py.detach(|| lock(&self.inner).submit(buffer)).map_err(client_error)?;
+        previous.map(|v| verdict_dict(py, &v)).transpose()
+    }
+
+    /// The submitted query's verdict: waits up to the timeout counted from the submit
+    /// (`timeout_s` None), or at most `timeout_s` (then None if it has not come). GIL released.
+    #[pyo3(signature = (timeout_s = None))]
+    fn verdict<'py>(&self, py: Python<'py>, timeout_s: Option<f64>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let wait = match timeout_s {
+            None => None,
+            Some(0.0) => Some(Duration::ZERO),
+            Some(t) => Some(timeout(t)?),
+        };
+        let verdict = py
+            .detach(|| {
+                let mut episode = lock(&self.inner);
+                match wait {
+                    None => episode.verdict().map(Some),
+                    Some(w) => episode.verdict_within(w),
+                }
+            })
+            .map_err(client_error)?;
+        verdict.map(|v| verdict_dict(py, &v)).transpose()
+    }
+
+    /// Whether a submitted query's verdict awaits collection.
+    #[getter]
+    fn pending(&self, py: Python<'_>) -> bool {
+        py.detach(|| lock(&self.inner).has_pending())
+    }
+
+    /// Why the task is uncalibrated although a calibration file names it (None otherwise).
+    #[getter]
+    fn uncalibrated_reason(&self) -> Option<&str> {
+        self.uncalibrated_reason.as_deref()
     }
 
     /// Publishes a C-contiguous uint8 `[H, W, C]` frame taken at control `step` (one copy).
@@ -308,4 +361,14 @@ pub fn daemon_status<'py>(py: Python<'py>, prefix: String, timeout_s: f64) -> Py
     d.set_item("compute_us", s.compute_us.to_vec())?;
     d.set_item("compute_samples", s.compute_samples)?;
     Ok(d)
+}
+
+/// The detailed status of the daemon serving `prefix` (`STATUS_DETAIL`), as the JSON text the
+/// daemon sent once its typed fields were checked (`sentinel.StatusDetail` reads it).
+#[pyfunction]
+#[pyo3(signature = (prefix, timeout_s))]
+pub fn daemon_status_detail(py: Python<'_>, prefix: String, timeout_s: f64) -> PyResult<String> {
+    let t = timeout(timeout_s)?;
+    let detail = py.detach(|| query_status_detail(&prefix, t)).map_err(client_error)?;
+    Ok(detail.json.to_string())
 }

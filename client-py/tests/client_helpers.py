@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 from typing import Optional
 
@@ -23,7 +24,7 @@ sys.path.insert(0, str(ROOT / "tests" / "python"))
 import reference  # noqa: E402  (the NumPy reference of method-facts.md)
 import sentinel  # noqa: E402
 
-__all__ = ["reference", "Daemon", "unique_prefix", "close", "drifting_batches", "write_episode"]
+__all__ = ["reference", "Daemon", "unique_prefix", "close", "drifting_batches", "write_episode", "calibration_file"]
 
 _COUNTER = itertools.count()
 RTOL = 1e-4
@@ -117,6 +118,17 @@ class Daemon:
                 return done
             assert time.monotonic() < deadline, f"no recording of {task} in {self.rec}:\n{self.log.read_text()}"
             time.sleep(0.05)
+
+
+def calibration_file(task: str, threshold: float) -> str:
+    """A sealed calibration file of `task`: alarm on stac_mmd above `threshold` (docs/offline-tools.md:
+    the body, then the `[end]` table with the body's CRC-32)."""
+    body = (
+        f'format = "sentinel.calibration.v2"\ntask = "{task}"\ndelta = 0.05\nquantile = "conformal"\n'
+        f'episodes = 50\n[stac]\nmmd_gamma = "median"\nkde_bandwidth = "max_eig"\nalarm = ["stac_mmd"]\n'
+        f"[thresholds]\nstac_mmd = {threshold}\n\n"
+    )
+    return body + f'[end]\ncrc32 = "{zlib.crc32(body.encode()):08x}"\n'
 
 
 def close(got, want, what: str, rtol: float = RTOL) -> None:

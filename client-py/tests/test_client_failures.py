@@ -210,10 +210,12 @@ def test_many_episodes_in_a_row_leak_no_shared_memory_fds_or_memory(daemon):
         gc.collect()
 
     episodes(20)  # warm-up: pools, publishers, recordings folders
-    time.sleep(0.5)
+    # The recorder writes behind the episodes (its files stay open until an episode's recording
+    # is complete): measure once every recording so far is complete, however loaded the machine.
+    daemon.recorded("leak", 20, timeout_s=120)
     me0, d0 = _resources(os.getpid()), _resources(daemon.pid)
     episodes(200)
-    time.sleep(0.5)
+    daemon.recorded("leak", 220, timeout_s=120)
     me1, d1 = _resources(os.getpid()), _resources(daemon.pid)
     assert me1[0] == me0[0] and d1[0] == d0[0], f"shared-memory mappings: client {me0[0]}->{me1[0]}, daemon {d0[0]}->{d1[0]}"
     assert me1[1] <= me0[1] + 1 and d1[1] <= d0[1] + 1, f"fds: client {me0[1]}->{me1[1]}, daemon {d0[1]}->{d1[1]}"

@@ -3,13 +3,12 @@ reference of the formulas, zero-copy loans and their invalidation, copies of oth
 
 from __future__ import annotations
 
-import zlib
 
 import numpy as np
 import pytest
 
 import sentinel
-from client_helpers import close, drifting_batches, reference
+from client_helpers import calibration_file, close, drifting_batches, reference
 
 B, H, K, A = 24, 8, 4, 3
 
@@ -72,24 +71,8 @@ def test_full_episode_verdicts_equal_numpy_and_the_recording_rescored(daemon):
         np.testing.assert_allclose(offline.scores[name], [v.scores[name] for v in verdicts], rtol=1e-9, atol=1e-12)
 
 
-CALIBRATION = """format = "sentinel.calibration.v2"
-task = "caltask"
-delta = 0.05
-quantile = "conformal"
-episodes = 50
-[stac]
-mmd_gamma = "median"
-kde_bandwidth = "max_eig"
-alarm = ["stac_mmd"]
-[thresholds]
-stac_mmd = {threshold}
-"""
 
 
-def sealed(body):
-    """A calibration file: `body` and the `[end]` table with its CRC-32 (docs/offline-tools.md)."""
-    body = body + "\n"
-    return body + f'[end]\ncrc32 = "{zlib.crc32(body.encode()):08x}"\n'
 
 
 def test_calibrated_task_raises_the_alarm_when_the_score_crosses_the_threshold(make_daemon):
@@ -98,7 +81,7 @@ def test_calibrated_task_raises_the_alarm_when_the_score_crosses_the_threshold(m
     want, _, _ = expected_values(batches, None, K, list(range(A)))
     eta = reference.cumulative(want["stac_mmd"])
     threshold = float((eta[2] + eta[3]) / 2)  # crossed at query 3
-    d = make_daemon("cal", {"caltask": sealed(CALIBRATION.format(threshold=threshold))})
+    d = make_daemon("cal", {"caltask": calibration_file("caltask", threshold)})
     with d.connect() as mon, mon.episode("caltask", h=H, k=K, batch=B, action_dim=A) as ep:
         assert not ep.uncalibrated
         verdicts = [ep.check(batches[i]) for i in range(q)]
@@ -261,7 +244,12 @@ def test_the_latency_example_prints_its_table(daemon):
     out = subprocess.run([sys.executable, str(example), "--prefix", daemon.prefix, "--queries", "4"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    rows = out.stdout.splitlines()[1:]
+    sync, asynchronous = out.stdout.split("\n\n")
+    rows = sync.splitlines()[1:]
     assert [r[:24].strip() for r in rows] == ["zero-copy, back to back", "copied, back to back", "zero-copy, 10 Hz",
                                               "copied, 10 Hz"]
     assert all(float(r.split()[-1]) > 0 for r in rows)
+    header, row = asynchronous.strip().splitlines()
+    assert header.startswith("asynchronous") and row.startswith("zero-copy, 10 Hz")
+    submit_p50, _, ready_p50, _, compute_p50 = (float(x) for x in row[24:].split())
+    assert 0 < submit_p50 and 0 < compute_p50 and 0 < ready_p50

@@ -2,6 +2,8 @@
 //! trajectory plus noise; with `--drift-at Q` the samples turn bimodal from query Q on, the
 //! kind of temporal inconsistency STAC flags), writes it straight into the loaned shared-memory
 //! request, and prints each verdict. `--jsonl FILE` writes one JSON object per verdict.
+//! `--asynchronous` submits each query (`Episode::submit`) and collects its verdict
+//! (`Episode::verdict`) at once, and also prints how long the submit took to return.
 //!
 //! `cargo run -p sentinel-client --example synthetic_policy -- --queries 50`
 
@@ -71,6 +73,9 @@ struct Args {
     /// Print nothing per query.
     #[arg(long)]
     quiet: bool,
+    /// Submit each query and collect its verdict after (the asynchronous check), instead of `check`.
+    #[arg(long)]
+    asynchronous: bool,
 }
 
 /// Fills `out` ([B, h, |A|]) with the query's samples.
@@ -114,6 +119,7 @@ fn main() -> anyhow::Result<()> {
     let period = Duration::from_secs_f64(1.0 / args.rate_hz);
     let mut rtt_us = Vec::with_capacity(args.queries);
     let mut compute_us = Vec::with_capacity(args.queries);
+    let mut submit_us = Vec::with_capacity(args.queries);
     let frame = vec![128u8; 32 * 32 * 3];
     let mut next = Instant::now();
     for q in 0..args.queries {
@@ -134,7 +140,13 @@ fn main() -> anyhow::Result<()> {
             buffer.scalars_mut()[0] = 0.1 * q as f32;
         }
         let start = Instant::now();
-        let verdict = episode.check(buffer).with_context(|| format!("check {q}"))?;
+        let verdict = if args.asynchronous {
+            episode.submit(buffer).with_context(|| format!("submit {q}"))?;
+            submit_us.push(start.elapsed().as_secs_f64() * 1e6);
+            episode.verdict().with_context(|| format!("verdict {q}"))?
+        } else {
+            episode.check(buffer).with_context(|| format!("check {q}"))?
+        };
         rtt_us.push(start.elapsed().as_secs_f64() * 1e6);
         compute_us.push(verdict.compute_us);
         if args.frames {
@@ -184,5 +196,12 @@ fn main() -> anyhow::Result<()> {
         pct(&mut compute_us, 0.5),
         pct(&mut compute_us, 0.99)
     );
+    if args.asynchronous {
+        eprintln!(
+            "asynchronous: submit returned in p50 {:.1} us, p99 {:.1} us (the round trip above: submit to verdict in hand)",
+            pct(&mut submit_us, 0.5),
+            pct(&mut submit_us, 0.99)
+        );
+    }
     Ok(())
 }

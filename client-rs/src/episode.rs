@@ -1,7 +1,7 @@
 //! Episodes: begin, per-query checks written straight into shared memory, frames, end.
 
-use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::request_mut::RequestMut;
@@ -127,13 +127,34 @@ impl VlmAnswers {
 }
 
 /// An open episode. Checks go in query order; [`Episode::end`] (or dropping it) ends it.
+///
+/// Two ways to check a query, with the same errors, loan rules and retry-safety:
+/// [`Episode::check`] sends it and waits for its verdict; [`Episode::submit`] sends it and
+/// returns at once, and [`Episode::verdict`] (or the next submit) collects the verdict later.
 pub struct Episode {
     conn: Arc<Connection>,
     id: u64,
     spec: EpisodeSpec,
     next_query: u64,
     uncalibrated: bool,
+    uncalibrated_reason: Option<String>,
+    /// The submitted query whose verdict has not been collected yet. In a mutex only so that
+    /// `Episode` stays `Sync` (a pending response is `Send`, not `Sync`): every `&mut self`
+    /// method reaches it through `get_mut`, which locks nothing.
+    in_flight: Mutex<Option<InFlight>>,
     ended: bool,
+}
+
+/// A check sent and not yet answered: its request, its resend if any, and the clock of its
+/// retries (all measured from the first send).
+struct InFlight {
+    pending: PendingCheck,
+    resent: Option<PendingCheck>,
+    resends: usize,
+    index: u64,
+    deadline: Instant,
+    /// When to send the query once more if no verdict has come (half the timeout), until done.
+    retry_at: Option<Instant>,
 }
 
 /// A check request loaned from shared memory: fill the batch (and the executed chunk and
@@ -186,12 +207,32 @@ impl Episode {
         r.action_dim = spec.action_dim as u32;
         r.scalar_count = spec.scalars.len() as u32;
         let answer = conn.control_round_trip(&r)?;
+        let uncalibrated = answer.flags & control_flags::UNCALIBRATED != 0;
+        let mut uncalibrated_reason = if uncalibrated { uncalibrated_reason(&answer.message) } else { None };
+        if uncalibrated_reason.is_some() {
+            // BEGIN's message holds 128 bytes, often less than the reason (it names the file):
+            // the detailed status has it whole. Rare (a rejected file), so worth a round trip.
+            let detail = crate::status::query_status_detail(conn.names().prefix(), conn.options.timeout);
+            if let Some(whole) = detail.ok().and_then(|d| d.rejected.into_iter().find(|r| r.task == spec.task)) {
+                uncalibrated_reason = Some(whole.reason);
+            }
+        }
+        if let Some(reason) = &uncalibrated_reason {
+            tracing::warn!(
+                episode = format!("{:016x}", answer.episode_id),
+                task = spec.task,
+                reason,
+                "episode begun UNCALIBRATED (scores only, never an alarm): the task's calibration file is rejected"
+            );
+        }
         Ok(Episode {
             conn,
             id: answer.episode_id,
             spec,
             next_query: 0,
-            uncalibrated: answer.flags & control_flags::UNCALIBRATED != 0,
+            uncalibrated,
+            uncalibrated_reason,
+            in_flight: Mutex::new(None),
             ended: false,
         })
     }
@@ -214,6 +255,25 @@ impl Episode {
     /// Whether the daemon has no calibration for the task (scores, never alarms).
     pub fn uncalibrated(&self) -> bool {
         self.uncalibrated
+    }
+
+    /// Why the task is uncalibrated although a calibration file names it: the daemon's reason
+    /// for rejecting that file (also logged as a warning at begin). BEGIN's `uncalibrated:
+    /// <reason>` says there is one; its 128 bytes often cut the reason short, so the client
+    /// reads it whole from the detailed status (falling back to the cut one if that fails).
+    /// `None` when the task is calibrated or simply has no calibration file.
+    pub fn uncalibrated_reason(&self) -> Option<&str> {
+        self.uncalibrated_reason.as_deref()
+    }
+
+    /// Whether a submitted query's verdict awaits collection ([`Episode::verdict`]).
+    pub fn has_pending(&self) -> bool {
+        self.in_flight.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
+    /// The submitted query, if any (no locking: `&mut self` is exclusive).
+    fn in_flight(&mut self) -> &mut Option<InFlight> {
+        self.in_flight.get_mut().unwrap_or_else(|p| p.into_inner())
     }
 
     fn layout(&self, executed: bool) -> CheckLayout {
@@ -256,67 +316,169 @@ impl Episode {
     /// last scored query with that query's verdict. After a timeout
     /// ([`ClientError::Unavailable`]) checking again is safe too: the next check carries the
     /// same index and gets the verdict of the query the daemon scored, or is scored itself.
-    pub fn check(&mut self, mut buffer: CheckBuffer) -> Result<Verdict, ClientError> {
-        if self.ended {
-            return Err(ClientError::EpisodeEnded(self.id));
-        }
-        if buffer.episode_id != self.id {
+    ///
+    /// While a [submitted](Episode::submit) query's verdict is uncollected, `check` refuses
+    /// with [`ClientError::InvalidInput`] (nothing sent): collect it with [`Episode::verdict`].
+    pub fn check(&mut self, buffer: CheckBuffer) -> Result<Verdict, ClientError> {
+        self.ensure_open()?;
+        if self.in_flight().is_some() {
             return Err(ClientError::InvalidInput(format!(
-                "buffer was loaned for episode {:#x}, not {:#x}",
-                buffer.episode_id, self.id
+                "query {} was submitted and its verdict is not collected: call verdict() before check()",
+                self.next_query
             )));
+        }
+        let mut flight = self.send(buffer)?;
+        let deadline = flight.deadline;
+        let verdict = self.drive(&mut flight, deadline)?;
+        verdict.ok_or_else(|| self.timed_out())
+    }
+
+    /// The error of a wait that reached its deadline without a verdict.
+    fn timed_out(&self) -> ClientError {
+        ClientError::Unavailable(format!("no answer to the check within {:?}", self.conn.options.timeout))
+    }
+
+    /// Asynchronous check: sends a filled buffer and returns as soon as the request is
+    /// published, so the policy can execute its chunk while the daemon scores the query;
+    /// collect the verdict with [`Episode::verdict`].
+    ///
+    /// If the previous submitted query's verdict was not collected yet, `submit` first waits
+    /// for it (as [`Episode::verdict`] does) and returns it: `Ok(Some(previous))`; otherwise
+    /// `Ok(None)`. If that previous verdict is an error, the error is returned and `buffer` is
+    /// not sent (its loan is given back; the episode's next query is still the failed one).
+    ///
+    /// Same errors, loan rules and retry-safety as [`Episode::check`]: the resend at half the
+    /// timeout and after a dropped request happen while the verdict is being waited for, all
+    /// timed from this send; the daemon's answer waits in shared memory until collected.
+    pub fn submit(&mut self, buffer: CheckBuffer) -> Result<Option<Verdict>, ClientError> {
+        self.ensure_open()?;
+        if buffer.episode_id != self.id {
+            return Err(wrong_episode(buffer.episode_id, self.id));
+        }
+        let previous = match self.in_flight().is_some() {
+            true => Some(self.verdict()?),
+            false => None,
+        };
+        let flight = self.send(buffer)?;
+        *self.in_flight() = Some(flight);
+        Ok(previous)
+    }
+
+    /// The verdict of the [submitted](Episode::submit) query, waiting for it at most the
+    /// connection's timeout counted from the submit ([`ClientError::Unavailable`] after it, as
+    /// for [`Episode::check`]; submitting again then re-sends the same query index safely).
+    /// A verdict carrying an error code becomes [`ClientError::Rejected`]. Without a submitted
+    /// query: [`ClientError::InvalidInput`].
+    pub fn verdict(&mut self) -> Result<Verdict, ClientError> {
+        match self.collect(None)? {
+            Some(verdict) => Ok(verdict),
+            None => {
+                *self.in_flight() = None; // the deadline passed: the query is given up, as by check
+                Err(self.timed_out())
+            }
+        }
+    }
+
+    /// As [`Episode::verdict`], waiting at most `wait` (0: just look): `Ok(None)` when the
+    /// verdict has not come by then; the query stays submitted, ask again later.
+    pub fn verdict_within(&mut self, wait: Duration) -> Result<Option<Verdict>, ClientError> {
+        self.collect(Some(wait))
+    }
+
+    /// Waits for the submitted query's verdict, until `wait` passes (if given) or its deadline.
+    fn collect(&mut self, wait: Option<Duration>) -> Result<Option<Verdict>, ClientError> {
+        self.ensure_open()?;
+        let Some(mut flight) = self.in_flight().take() else {
+            return Err(ClientError::InvalidInput("no query was submitted: call submit() before verdict()".into()));
+        };
+        let until = wait.map_or(flight.deadline, |w| (Instant::now() + w).min(flight.deadline));
+        let answer = self.drive(&mut flight, until);
+        if let Ok(None) = answer {
+            *self.in_flight() = Some(flight); // not yet: still submitted
+        }
+        answer
+    }
+
+    /// Fails once the episode has ended.
+    fn ensure_open(&self) -> Result<(), ClientError> {
+        if self.ended { Err(ClientError::EpisodeEnded(self.id)) } else { Ok(()) }
+    }
+
+    /// Publishes `buffer` as the next query and wakes the daemon.
+    fn send(&self, mut buffer: CheckBuffer) -> Result<InFlight, ClientError> {
+        if buffer.episode_id != self.id {
+            return Err(wrong_episode(buffer.episode_id, self.id));
         }
         let index = self.next_query;
         buffer.request.user_header_mut().query_index = index;
         let timeout = self.conn.options.timeout;
         let start = Instant::now();
-        let deadline = start + timeout;
-        let mut retry_at = Some(start + timeout / 2);
-        let mut pending = buffer.request.send().map_err(ClientError::ipc("sending a check"))?;
+        let pending = buffer.request.send().map_err(ClientError::ipc("sending a check"))?;
         self.conn.wake_daemon();
-        let mut resent: Option<PendingCheck> = None;
-        let mut resends = 0;
+        Ok(InFlight {
+            pending,
+            resent: None,
+            resends: 0,
+            index,
+            deadline: start + timeout,
+            retry_at: Some(start + timeout / 2),
+        })
+    }
+
+    /// Waits for the verdict of `flight` until `until` (at most its deadline), resending as
+    /// [`Episode::check`] describes: `Ok(None)` when `until` came first (before the deadline);
+    /// at the deadline, [`ClientError::Unavailable`]. A verdict advances the query index.
+    fn drive(&mut self, flight: &mut InFlight, until: Instant) -> Result<Option<Verdict>, ClientError> {
+        let timeout = self.conn.options.timeout;
+        let until = until.min(flight.deadline);
         let verdict = loop {
-            let until = retry_at.map_or(deadline, |t| t.min(deadline));
-            match self.conn.wait_check_until(&pending, resent.as_ref(), until)? {
+            let wait_until = flight.retry_at.map_or(until, |t| t.min(until));
+            match self.conn.wait_check_until(&flight.pending, flight.resent.as_ref(), wait_until)? {
                 // Only this query's verdict counts (a response to anything else is discarded).
-                Waited::Answer(v) if v.episode_id == self.id && v.query_index == index => break v,
+                Waited::Answer(v) if v.episode_id == self.id && v.query_index == flight.index => break v,
                 Waited::Answer(_) => continue,
-                Waited::NotYet if Instant::now() >= deadline => {
-                    return Err(ClientError::Unavailable(format!("no answer to the check within {timeout:?}")));
-                }
                 Waited::NotYet => {
-                    // Half the timeout without an answer: send the query once more and take the
-                    // first answer of the two. If every request is loaned out, just keep waiting.
-                    retry_at = None;
-                    if let Ok(again) = resend(&self.conn, &pending) {
-                        resent = Some(again);
-                        resends += 1;
-                        self.conn.wake_daemon();
+                    let now = Instant::now();
+                    if now >= flight.deadline {
+                        return Err(ClientError::Unavailable(format!("no answer to the check within {timeout:?}")));
+                    }
+                    if flight.retry_at.is_some_and(|t| now >= t) {
+                        // Half the timeout without an answer: send the query once more and take
+                        // the first answer of the two. If every request is loaned out, just keep
+                        // waiting.
+                        flight.retry_at = None;
+                        if let Ok(again) = resend(&self.conn, &flight.pending) {
+                            flight.resent = Some(again);
+                            flight.resends += 1;
+                            self.conn.wake_daemon();
+                        }
+                    } else if now >= until {
+                        return Ok(None); // the caller's wait is over, the deadline is not
                     }
                 }
                 Waited::Dropped => {
                     // The daemon let go of the request(s) unanswered: if it still runs, send again.
                     self.conn.ensure_daemon_alive()?;
-                    retry_at = None;
-                    let again = if resends < MAX_RESENDS { resend(&self.conn, &pending).ok() } else { None };
+                    flight.retry_at = None;
+                    let again =
+                        if flight.resends < MAX_RESENDS { resend(&self.conn, &flight.pending).ok() } else { None };
                     let Some(again) = again else {
                         return Err(ClientError::Unavailable("sentineld dropped the check without answering".into()));
                     };
-                    pending = again;
-                    resent = None;
-                    resends += 1;
+                    flight.pending = again;
+                    flight.resent = None;
+                    flight.resends += 1;
                     self.conn.wake_daemon();
                 }
             }
         };
-        // Dropping `pending` and `resent` abandons whichever is still unanswered: its late
-        // answer is never read.
+        // Dropping the flight abandons whichever request is still unanswered: its late answer
+        // is never read.
         if verdict.error != 0 {
             return Err(ClientError::from_wire(verdict.error, &verdict.message));
         }
         self.next_query += 1;
-        Ok(verdict)
+        Ok(Some(verdict))
     }
 
     /// Convenience: copies `batch` (and `executed`, `scalars`) once into a loaned buffer and checks.
@@ -326,6 +488,29 @@ impl Episode {
         executed: Option<&[f32]>,
         scalars: &[f32],
     ) -> Result<Verdict, ClientError> {
+        let buffer = self.loan_filled(batch, executed, scalars)?;
+        self.check(buffer)
+    }
+
+    /// Convenience: copies `batch` (and `executed`, `scalars`) once into a loaned buffer and
+    /// [submits](Episode::submit) it.
+    pub fn submit_slice(
+        &mut self,
+        batch: &[f32],
+        executed: Option<&[f32]>,
+        scalars: &[f32],
+    ) -> Result<Option<Verdict>, ClientError> {
+        let buffer = self.loan_filled(batch, executed, scalars)?;
+        self.submit(buffer)
+    }
+
+    /// A loaned buffer holding copies of `batch`, `executed` and `scalars`, their lengths checked.
+    fn loan_filled(
+        &self,
+        batch: &[f32],
+        executed: Option<&[f32]>,
+        scalars: &[f32],
+    ) -> Result<CheckBuffer, ClientError> {
         let layout = self.layout(executed.is_some());
         if batch.len() != layout.batch_len {
             return Err(ClientError::InvalidInput(format!(
@@ -359,7 +544,7 @@ impl Episode {
             dst.copy_from_slice(src);
         }
         buffer.scalars_mut().copy_from_slice(scalars);
-        self.check(buffer)
+        Ok(buffer)
     }
 
     /// Publishes a camera frame `[height, width, channels]` u8 taken at control `step`
@@ -405,10 +590,13 @@ impl Episode {
     }
 
     /// Ends the episode with its success label (`None`: unknown). Further calls fail with
-    /// [`ClientError::EpisodeEnded`].
+    /// [`ClientError::EpisodeEnded`]. A submitted query whose verdict was not collected is
+    /// waited for first (at most the timeout; its verdict or error is discarded), so the
+    /// daemon has scored it, and recorded it, before the episode ends.
     pub fn end(&mut self, success: Option<bool>) -> Result<(), ClientError> {
-        if self.ended {
-            return Err(ClientError::EpisodeEnded(self.id));
+        self.ensure_open()?;
+        if self.in_flight().is_some() {
+            let _ = self.collect(None);
         }
         self.ended = true;
         let mut r = self.conn.request(op::END);
@@ -437,6 +625,21 @@ impl Episode {
     }
 }
 
+/// The error for a buffer loaned by another episode.
+fn wrong_episode(loaned_for: u64, this: u64) -> ClientError {
+    ClientError::InvalidInput(format!("buffer was loaned for episode {loaned_for:#x}, not {this:#x}"))
+}
+
+/// The reason in BEGIN's `uncalibrated: <reason>` message, if it carries one (a reason cut
+/// inside a UTF-8 character at the field's end keeps its valid part).
+fn uncalibrated_reason(message: &[u8]) -> Option<String> {
+    let end = message.iter().position(|&b| b == 0).unwrap_or(message.len());
+    let text = String::from_utf8_lossy(&message[..end]);
+    let text = text.trim_end_matches(char::REPLACEMENT_CHARACTER).trim();
+    let reason = text.strip_prefix("uncalibrated:").unwrap_or(text).trim();
+    (!reason.is_empty()).then(|| reason.to_owned())
+}
+
 /// Sends the query of `pending` again: the same header and a copy of its payload, read back
 /// from the request in shared memory.
 fn resend(conn: &Connection, pending: &PendingCheck) -> Result<PendingCheck, ClientError> {
@@ -453,5 +656,29 @@ impl Drop for Episode {
             // An episode dropped without end() is ended unlabelled; errors cannot surface here.
             let _ = self.end(None);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::uncalibrated_reason;
+
+    fn field(text: &[u8]) -> [u8; sentinel_core::wire::MESSAGE_LEN] {
+        let mut f = [0u8; sentinel_core::wire::MESSAGE_LEN];
+        f[..text.len()].copy_from_slice(text);
+        f
+    }
+
+    #[test]
+    fn the_uncalibrated_reason_is_read_from_begins_message() {
+        assert_eq!(uncalibrated_reason(&field(b"")), None);
+        assert_eq!(uncalibrated_reason(&field(b"uncalibrated: ")), None);
+        assert_eq!(uncalibrated_reason(&field(b"uncalibrated: a.toml: negative")).as_deref(), Some("a.toml: negative"));
+        // Cut inside a two-byte character at the field's end: the valid part is kept.
+        let mut cut = b"uncalibrated: caf".to_vec();
+        cut.extend_from_slice(&"\u{e9}".as_bytes()[..1]);
+        assert_eq!(uncalibrated_reason(&field(&cut)).as_deref(), Some("caf"));
+        let full = [b'x'; sentinel_core::wire::MESSAGE_LEN];
+        assert_eq!(uncalibrated_reason(&full).map(|r| r.len()), Some(sentinel_core::wire::MESSAGE_LEN));
     }
 }

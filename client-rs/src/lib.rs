@@ -11,7 +11,32 @@
 //!     let verdict = episode.check(buffer)?;             // zero-copy to the daemon
 //!     if verdict.alarm() { break; }
 //! }
-//! episode.end(Some(true))?;
+//! episode.end(None)?;                                   // label only what you know
+//! # Ok(()) }
+//! ```
+//!
+//! **Asynchronous check.** [`Episode::submit`] returns as soon as the request is published, so
+//! the policy executes its chunk while the daemon scores the query; [`Episode::verdict`] (or
+//! [`Episode::verdict_within`] to poll, or the next submit, which returns it) collects the
+//! verdict. Prefer it when the loop has work between sampling and the next query: at 10 Hz with
+//! k steps executed per chunk the next query is k x 100 ms away and the verdict of this one
+//! arrives within about a millisecond, long before it. Keep [`Episode::check`] when the chunk
+//! must not start before its verdict. Same errors, loan rules and retry-safety; one query in
+//! flight per episode.
+//!
+//! ```no_run
+//! # use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
+//! # fn main() -> Result<(), sentinel_client::ClientError> {
+//! # let monitor = Monitor::connect(ConnectOptions::default())?;
+//! let mut episode = monitor.begin(EpisodeSpec::new("pusht", 16, 8, 256, 2))?;
+//! for _query in 0..10 {
+//!     let mut buffer = episode.loan(false)?;
+//!     buffer.batch_mut().fill(0.5);
+//!     episode.submit(buffer)?;                          // published: returns at once
+//!     // ... execute the first k steps of the chunk ...
+//!     if episode.verdict()?.alarm() { break; }          // long in by now
+//! }
+//! episode.end(None)?;
 //! # Ok(()) }
 //! ```
 //!

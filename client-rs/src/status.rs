@@ -4,6 +4,8 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client;
 use iceoryx2::prelude::*;
 use sentinel_core::wire::{ControlRequest, ControlResponse, ServiceNames, op};
 
@@ -49,6 +51,80 @@ impl From<&ControlResponse> for DaemonStatus {
 
 /// Asks the daemon serving `prefix` for its status, waiting at most `timeout`.
 pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, ClientError> {
+    status_round_trip::<ControlResponse, _>(prefix, op::STATUS, ServiceNames::control, timeout, |answer| {
+        Ok(DaemonStatus::from(&crate::connection::check_control_answer(*answer)?))
+    })
+}
+
+/// The answer type of a status service (`ControlResponse` for STATUS, bytes for
+/// STATUS_DETAIL). iceoryx2 opens and receives sized and slice payloads through different
+/// impls, so [`impl_status_answer`] writes the same code for each.
+trait StatusAnswer: core::fmt::Debug + IceoryxSend {
+    /// Opens the request-response service `service` (a server must serve it: else
+    /// `Unavailable`, naming `prefix`) and a client of it.
+    fn open_client(
+        node: &Node<Ipc>,
+        service: &ServiceName,
+        prefix: &str,
+    ) -> Result<Client<Ipc, ControlRequest, (), Self, ()>, ClientError>;
+
+    /// The answer to `pending` if it is in, through `read`.
+    fn try_receive<T>(
+        pending: &PendingResponse<Ipc, ControlRequest, (), Self, ()>,
+        read: impl FnOnce(&Self) -> Result<T, ClientError>,
+    ) -> Result<Option<T>, ClientError>;
+}
+
+/// Implements [`StatusAnswer`] for an answer type.
+macro_rules! impl_status_answer {
+    ($res:ty) => {
+        impl StatusAnswer for $res {
+            fn open_client(
+                node: &Node<Ipc>,
+                service: &ServiceName,
+                prefix: &str,
+            ) -> Result<Client<Ipc, ControlRequest, (), Self, ()>, ClientError> {
+                let service =
+                    node.service_builder(service).request_response::<ControlRequest, $res>().open().map_err(|e| {
+                        ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?} ({e:?})"))
+                    })?;
+                if service.dynamic_config().number_of_servers() == 0 {
+                    return Err(ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?}")));
+                }
+                service.client_builder().create().map_err(ClientError::ipc("status client"))
+            }
+
+            fn try_receive<T>(
+                pending: &PendingResponse<Ipc, ControlRequest, (), Self, ()>,
+                read: impl FnOnce(&Self) -> Result<T, ClientError>,
+            ) -> Result<Option<T>, ClientError> {
+                pending
+                    .receive()
+                    .map_err(ClientError::ipc("receiving the status"))?
+                    .map(|a| read(a.payload()))
+                    .transpose()
+            }
+        }
+    };
+}
+
+impl_status_answer!(ControlResponse);
+impl_status_answer!([u8]);
+
+/// One status request of `op` to the daemon serving `prefix` on the request-response service
+/// `service` (answering `Res`), without registering as a client: opens a node, the service's
+/// client and the daemon's wake-up notifier, sends, and polls for the answer until `timeout`;
+/// `read` turns the answer into the result.
+fn status_round_trip<Res, T>(
+    prefix: &str,
+    op: u32,
+    service: fn(&ServiceNames) -> String,
+    timeout: Duration,
+    read: impl Fn(&Res) -> Result<T, ClientError>,
+) -> Result<T, ClientError>
+where
+    Res: StatusAnswer + ?Sized,
+{
     let names = ServiceNames::new(prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
     let node = NodeBuilder::new()
         .config(&crate::connection::iceoryx2_config()?)
@@ -56,15 +132,7 @@ pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, Cli
         .create::<Ipc>()
         .map_err(ClientError::ipc("node creation"))?;
     let name = |n: String| ServiceName::new(&n).map_err(|e| ClientError::InvalidInput(format!("{n:?}: {e:?}")));
-    let service = node
-        .service_builder(&name(names.control())?)
-        .request_response::<ControlRequest, ControlResponse>()
-        .open()
-        .map_err(|e| ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?} ({e:?})")))?;
-    if service.dynamic_config().number_of_servers() == 0 {
-        return Err(ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?}")));
-    }
-    let client = service.client_builder().create().map_err(ClientError::ipc("control client"))?;
+    let client = Res::open_client(&node, &name(service(&names))?, prefix)?;
     let wake = node
         .service_builder(&name(names.daemon_wake())?)
         .event()
@@ -73,14 +141,13 @@ pub fn query_status(prefix: &str, timeout: Duration) -> Result<DaemonStatus, Cli
         .notifier_builder()
         .create()
         .map_err(ClientError::ipc("daemon notifier"))?;
-    let request = ControlRequest { op: op::STATUS, pid: std::process::id(), ..ControlRequest::default() };
+    let request = ControlRequest { op, pid: std::process::id(), ..ControlRequest::default() };
     let pending = client.send_copy(request).map_err(ClientError::ipc("sending the status request"))?;
     let _ = wake.notify();
     let deadline = Instant::now() + timeout;
     loop {
-        if let Some(answer) = pending.receive().map_err(ClientError::ipc("receiving the status"))? {
-            let answer = crate::connection::check_control_answer(*answer.payload())?;
-            return Ok(DaemonStatus::from(&answer));
+        if let Some(answer) = Res::try_receive(&pending, &read)? {
+            return Ok(answer);
         }
         if Instant::now() >= deadline {
             return Err(ClientError::Unavailable(format!("no status answer within {timeout:?}")));
@@ -188,50 +255,15 @@ impl StatusDetail {
 /// Asks the daemon serving `prefix` for its detailed status (works with or without a VLM
 /// monitor), waiting at most `timeout`.
 pub fn query_status_detail(prefix: &str, timeout: Duration) -> Result<StatusDetail, ClientError> {
-    let names = ServiceNames::new(prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
-    let node = NodeBuilder::new()
-        .config(&crate::connection::iceoryx2_config()?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(ClientError::ipc("node creation"))?;
-    let name = |n: String| ServiceName::new(&n).map_err(|e| ClientError::InvalidInput(format!("{n:?}: {e:?}")));
-    let service = node
-        .service_builder(&name(names.vlm())?)
-        .request_response::<ControlRequest, [u8]>()
-        .open()
-        .map_err(|e| ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?} ({e:?})")))?;
-    if service.dynamic_config().number_of_servers() == 0 {
-        return Err(ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?}")));
-    }
-    let client = service.client_builder().create().map_err(ClientError::ipc("status client"))?;
-    let wake = node
-        .service_builder(&name(names.daemon_wake())?)
-        .event()
-        .open()
-        .map_err(|e| ClientError::Unavailable(format!("opening {}: {e:?}", names.daemon_wake())))?
-        .notifier_builder()
-        .create()
-        .map_err(ClientError::ipc("daemon notifier"))?;
-    let request = ControlRequest { op: op::STATUS_DETAIL, pid: std::process::id(), ..ControlRequest::default() };
-    let pending = client.send_copy(request).map_err(ClientError::ipc("sending the status request"))?;
-    let _ = wake.notify();
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(answer) = pending.receive().map_err(ClientError::ipc("receiving the status"))? {
-            let json: serde_json::Value = serde_json::from_slice(answer.payload())
-                .map_err(|e| ClientError::ProtocolMismatch(format!("the status detail is not JSON: {e}")))?;
-            let error = json["error"].as_u64().unwrap_or(0) as u32;
-            if error != 0 {
-                let mut message = [0u8; sentinel_core::wire::MESSAGE_LEN];
-                sentinel_core::wire::encode_text(&mut message, json["message"].as_str().unwrap_or(""));
-                return Err(ClientError::from_wire(error, &message));
-            }
-            return StatusDetail::from_json(json);
+    status_round_trip::<[u8], _>(prefix, op::STATUS_DETAIL, ServiceNames::vlm, timeout, |payload| {
+        let json: serde_json::Value = serde_json::from_slice(payload)
+            .map_err(|e| ClientError::ProtocolMismatch(format!("the status detail is not JSON: {e}")))?;
+        let error = json["error"].as_u64().unwrap_or(0) as u32;
+        if error != 0 {
+            let mut message = [0u8; sentinel_core::wire::MESSAGE_LEN];
+            sentinel_core::wire::encode_text(&mut message, json["message"].as_str().unwrap_or(""));
+            return Err(ClientError::from_wire(error, &message));
         }
-        if Instant::now() >= deadline {
-            return Err(ClientError::Unavailable(format!("no status answer within {timeout:?}")));
-        }
-        // Rare and not latency-critical: poll instead of owning a wake-up service.
-        std::thread::sleep(Duration::from_millis(1));
-    }
+        StatusDetail::from_json(json)
+    })
 }

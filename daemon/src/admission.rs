@@ -38,17 +38,19 @@ impl EpisodeCost {
 pub fn workspace_bytes(batch: u64, dim: u64) -> u64 {
     let n = batch.saturating_mul(2);
     let (d, nn) = (dim, n.saturating_mul(n));
-    let lanczos_dim = d.min(n);
+    let lanczos_dim = n.min(d.saturating_mul(2));
     let parts = [
         n.saturating_mul(d).saturating_mul(4), // z
         n.div_ceil(TILE_COLS).saturating_mul(TILE_COLS).saturating_mul(d).saturating_mul(4), // zt
         nn.saturating_mul(4),                  // sq_dist
         if d <= n { d.saturating_mul(d).saturating_mul(8) } else { 0 }, // cov
-        (nn.saturating_sub(n) / 2).saturating_mul(4), // median window (u32 per pair)
+        if d <= n { d.div_ceil(16).saturating_mul(16).saturating_mul(n).saturating_mul(4) } else { 0 }, // zc
+        n.div_ceil(16).saturating_mul(n).saturating_mul(4), // per row-block column sums
+        (nn.saturating_sub(n) / 2 + 8).saturating_mul(4), // median window (u32 per pair, 8 spare)
         (lanczos_dim.min(LANCZOS_STEPS) + 2).saturating_mul(lanczos_dim).saturating_mul(8), // Lanczos
         d.saturating_mul(8),                   // mean
-        n.saturating_mul(4 + 4 + 8),           // norms, col_acc, own
-        batch.saturating_mul(4 * 3 + 8 * 2),   // minima, spare, cross terms
+        n.saturating_mul(4 + 8 + 16),          // norms, own, row sums
+        batch.saturating_mul(4 * 2 + 8 * 2),   // minima, cross terms
     ];
     parts.iter().fold(0u64, |a, &b| a.saturating_add(b))
 }
@@ -125,10 +127,19 @@ mod tests {
     #[test]
     fn workspace_estimate_matches_the_buffers_at_a_known_shape() {
         // pusht: B = 256, D = 16: n = 512, z and zt 32 KiB each, sq_dist 1 MiB, median window
-        // 511.5 KiB, covariance 2 KiB, Lanczos 18 x 16 x 8.
+        // 511.5 KiB, covariance 2 KiB and its column-block pack 32 KiB, row-block column sums
+        // 64 KiB, Lanczos (up to the Gram's dimension min(n, 2 D) = 32) 34 x 32 x 8.
         let n = 512u64;
-        let expected =
-            n * 16 * 4 * 2 + n * n * 4 + n * (n - 1) / 2 * 4 + 16 * 16 * 8 + 18 * 16 * 8 + 16 * 8 + n * 16 + 256 * 28;
+        let expected = n * 16 * 4 * 2
+            + n * n * 4
+            + (n * (n - 1) / 2 + 8) * 4
+            + 16 * 16 * 8
+            + 16 * n * 4
+            + (n / 16) * n * 4
+            + 34 * 32 * 8
+            + 16 * 8
+            + n * 28
+            + 256 * 24;
         assert_eq!(workspace_bytes(256, 16), expected);
     }
 

@@ -15,9 +15,10 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use sentinel_core::calibration::{CalibrationFile, QuantileRule};
+use sentinel_core::calibration::{CalibrationFile, QuantileRule, ThresholdBand};
 use sentinel_core::task::{TaskConfig, TaskError, TaskStac};
 
 /// What a new episode of a task is scored with.
@@ -31,6 +32,8 @@ pub struct TaskPlan {
     pub rate_hz: Option<f64>,
     /// Thresholds and their comparison, when calibrated.
     pub calibration: Option<(QuantileRule, BTreeMap<String, f64>)>,
+    /// Per-query threshold bands by detector name, when calibrated with `threshold = "band"`.
+    pub bands: BTreeMap<String, Arc<ThresholdBand>>,
     /// Why the task is uncalibrated although a calibration file names it (rejected files).
     pub calibration_problem: Option<String>,
 }
@@ -268,6 +271,9 @@ impl TaskCatalog {
             shape,
             rate_hz,
             calibration: calibration.map(|f| (f.quantile, f.thresholds.clone())),
+            bands: calibration
+                .map(|f| f.bands.iter().map(|(d, b)| (d.clone(), Arc::new(b.clone()))).collect())
+                .unwrap_or_default(),
             calibration_problem: self.rejected_tasks.get(task).cloned(),
         })
     }
@@ -313,6 +319,7 @@ impl TaskCatalog {
                     "episodes": c.file.episodes,
                     "alarm": c.file.stac.alarm,
                     "thresholds": c.file.thresholds,
+                    "threshold": c.file.threshold.to_string(),
                     "loaded_unix_s": c.loaded_unix_s,
                 })
             })
@@ -340,22 +347,9 @@ impl TaskCatalog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sentinel_core::calibration::CALIBRATION_FORMAT;
 
     fn calibration(task: &str, threshold: f64) -> CalibrationFile {
-        CalibrationFile {
-            format: CALIBRATION_FORMAT.into(),
-            task: task.into(),
-            delta: 0.05,
-            quantile: QuantileRule::Conformal,
-            episodes: 50,
-            samples: None,
-            seed: None,
-            stac: TaskStac::default(),
-            thresholds: [("stac_mmd".to_string(), threshold), ("output_variance".to_string(), 0.25)]
-                .into_iter()
-                .collect(),
-        }
+        CalibrationFile::constant(task, [("stac_mmd", threshold), ("output_variance", 0.25)])
     }
 
     fn calibrated(c: &TaskCatalog, task: &str) -> Option<f64> {

@@ -182,6 +182,35 @@ impl VlmSection {
     }
 }
 
+/// `[metrics]`: the opt-in Prometheus endpoint (`docs/metrics.md`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// `IP:PORT` the HTTP endpoint `/metrics` listens on ("": no endpoint, the default).
+    pub listen: String,
+    /// Most HTTP connections served at once; further ones are closed at once.
+    pub max_connections: usize,
+    /// Seconds one connection may take, request and answer together.
+    pub timeout_s: f64,
+    /// Most tasks with their own series; episodes of further tasks are counted under `task="*"`.
+    pub max_tasks: usize,
+}
+
+impl MetricsConfig {
+    /// The address to listen on, when the endpoint is on (validated at start-up).
+    pub fn address(&self) -> Option<std::net::SocketAddr> {
+        self.listen.parse().ok()
+    }
+}
+
+/// `[compute]`: the threads a check's STAC computation is split over (`docs/sentineld.md`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComputeConfig {
+    /// Threads per check, the event-loop thread included (1: no pool, the loop thread alone).
+    pub threads: usize,
+}
+
 /// `[log]`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -206,6 +235,10 @@ pub struct DaemonConfig {
     pub log: LogConfig,
     /// `[vlm]`.
     pub vlm: VlmSection,
+    /// `[metrics]`.
+    pub metrics: MetricsConfig,
+    /// `[compute]`.
+    pub compute: ComputeConfig,
 }
 
 #[derive(Deserialize)]
@@ -217,6 +250,8 @@ struct RawConfig {
     recording: RecordingConfig,
     log: LogConfig,
     vlm: VlmSection,
+    metrics: MetricsConfig,
+    compute: ComputeConfig,
 }
 
 impl DaemonConfig {
@@ -267,6 +302,8 @@ impl DaemonConfig {
             recording: raw.recording,
             log: raw.log,
             vlm: raw.vlm,
+            metrics: raw.metrics,
+            compute: raw.compute,
         };
         config.validate(origin)?;
         Ok(config)
@@ -302,6 +339,9 @@ impl DaemonConfig {
         }
         if !s.runtime_dir.as_os_str().is_empty() && !s.runtime_dir.is_absolute() {
             return invalid("service.runtime_dir", format!("must be an absolute path, got {:?}", s.runtime_dir));
+        }
+        if !(1..=256).contains(&self.compute.threads) {
+            return invalid("compute.threads", format!("must be 1..=256, got {}", self.compute.threads));
         }
         let l = &self.limits;
         for (key, value, max) in [
@@ -367,6 +407,22 @@ impl DaemonConfig {
         }
         if !v.tasks.is_empty() && v.config.as_os_str().is_empty() {
             return invalid("vlm.tasks", "set, but no VLM monitor is configured (vlm.config is empty)".into());
+        }
+        let m = &self.metrics;
+        if !m.listen.is_empty() && m.address().is_none() {
+            return invalid(
+                "metrics.listen",
+                format!("must be IP:PORT (e.g. \"127.0.0.1:9464\") or \"\" for none, got {:?}", m.listen),
+            );
+        }
+        if !(1..=1024).contains(&m.max_connections) {
+            return invalid("metrics.max_connections", format!("must be 1..=1024, got {}", m.max_connections));
+        }
+        if !(m.timeout_s.is_finite() && (0.01..=600.0).contains(&m.timeout_s)) {
+            return invalid("metrics.timeout_s", format!("must be 0.01..=600 seconds, got {}", m.timeout_s));
+        }
+        if !(1..=100_000).contains(&m.max_tasks) {
+            return invalid("metrics.max_tasks", format!("must be 1..=100000, got {}", m.max_tasks));
         }
         if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.filter) {
             return invalid("log.filter", format!("is not a tracing filter: {e}"));
@@ -525,5 +581,24 @@ mod tests {
         assert!(e.contains("recording.max_age_s"), "{e}");
         let e = DaemonConfig::parse("[vlm]\nanswer_wait_s = -1", "f.toml").unwrap_err().to_string();
         assert!(e.contains("vlm.answer_wait_s"), "{e}");
+        for bad in ["localhost:9464", "127.0.0.1", "9464", "127.0.0.1:99999", "[::1]"] {
+            let e = DaemonConfig::parse(&format!("[metrics]\nlisten = \"{bad}\""), "f.toml").unwrap_err().to_string();
+            assert!(e.contains("metrics.listen") && e.contains("f.toml"), "{bad}: {e}");
+        }
+        let e = DaemonConfig::parse("[metrics]\nmax_connections = 0", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("metrics.max_connections"), "{e}");
+        let e = DaemonConfig::parse("[metrics]\nlistn = \"127.0.0.1:1\"", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("listn"), "{e}");
+        let c = DaemonConfig::parse("[metrics]\nlisten = \"[::1]:9464\"", "f.toml").unwrap();
+        assert_eq!(c.metrics.address(), Some("[::1]:9464".parse().unwrap()));
+        assert_eq!(DaemonConfig::builtin().metrics.address(), None, "off by default");
+        for bad in ["0", "257"] {
+            let e = DaemonConfig::parse(&format!("[compute]\nthreads = {bad}"), "f.toml").unwrap_err().to_string();
+            assert!(e.contains("compute.threads") && e.contains("f.toml"), "{bad}: {e}");
+        }
+        let e = DaemonConfig::parse("[compute]\nthread = 2", "f.toml").unwrap_err().to_string();
+        assert!(e.contains("thread"), "{e}");
+        assert_eq!(DaemonConfig::builtin().compute.threads, 1);
+        assert_eq!(DaemonConfig::parse("[compute]\nthreads = 2", "f.toml").unwrap().compute.threads, 2);
     }
 }

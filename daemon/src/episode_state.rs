@@ -1,18 +1,21 @@
 //! One open episode: its geometry and STAC workspace (allocated at begin, so a check
 //! allocates nothing), its cumulative scores, and the previous query's batch.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::prelude::ipc;
 use sentinel_core::baselines::{output_variance, temporal_min};
-use sentinel_core::calibration::QuantileRule;
+use sentinel_core::calibration::{QuantileRule, ThresholdBand};
+use sentinel_core::score::CumulativeScore;
 use sentinel_core::stac::{ChunkBatch, OverlapGeometry, StacError, StacSettings, StacWorkspace};
 use sentinel_core::wire::{
     CheckHeader, CheckLayout, FrameHeader, MAX_DETECTORS, Verdict, detector, error_code, verdict_flags,
 };
 
+use crate::compute::ComputePool;
 use crate::recorder::Recording;
 
 /// A check request as the daemon receives it: header and payload in the client's shared memory.
@@ -32,15 +35,6 @@ pub enum PrevBatch {
         /// Whether the executed chunk follows the batch.
         executed: bool,
     },
-}
-
-/// A frame as the VLM monitor will read it: the newest one of the episode.
-#[derive(Debug, Default)]
-pub struct LatestFrame {
-    /// Its header.
-    pub header: FrameHeader,
-    /// `height * width * channels` bytes.
-    pub pixels: Vec<u8>,
 }
 
 /// How a check was refused: a wire error code and a short message.
@@ -72,10 +66,14 @@ pub struct EpisodeState {
     pub scalar_count: usize,
     settings: StacSettings,
     workspace: StacWorkspace,
+    /// Where the distances are computed (`[compute] threads`); the loop thread alone by default.
+    compute: ComputePool,
     thresholds: [f64; MAX_DETECTORS],
+    /// Per-query bands (`threshold = "band"` calibrations): they set `thresholds` per query.
+    bands: [Option<Arc<ThresholdBand>>; MAX_DETECTORS],
     alarm_detectors: u32,
     rule: Option<QuantileRule>,
-    scores: [f64; MAX_DETECTORS],
+    scores: [CumulativeScore; MAX_DETECTORS],
     /// The index the next check must carry.
     pub next_query: u64,
     prev: PrevBatch,
@@ -83,8 +81,6 @@ pub struct EpisodeState {
     pub last_activity: Instant,
     /// Recording buffers, when the task is recorded.
     pub recording: Option<Recording>,
-    /// The newest frame.
-    pub latest_frame: Option<LatestFrame>,
     /// The VLM monitor's link, when it watches the episode.
     pub vlm: Option<crate::vlm_link::EpisodeVlm>,
     /// The verdict sent for query `next_query - 1`, answered again to a resend of that index.
@@ -115,6 +111,8 @@ pub struct EpisodeScoring {
     pub settings: StacSettings,
     /// Thresholds per slot (+inf: none).
     pub thresholds: [f64; MAX_DETECTORS],
+    /// Per-query threshold bands per slot, for band calibrations.
+    pub bands: [Option<Arc<ThresholdBand>>; MAX_DETECTORS],
     /// Slots raising the combined alarm.
     pub alarm_detectors: u32,
     /// The comparison, `None` when uncalibrated.
@@ -129,29 +127,36 @@ impl EpisodeState {
             id,
             client,
             task,
-            workspace: StacWorkspace::new(geometry.clone(), batch),
+            workspace: {
+                let mut ws = StacWorkspace::new(geometry.clone(), batch);
+                ws.set_parallel(false);
+                ws
+            },
+            compute: ComputePool::new(1).expect("one thread needs no pool"),
             geometry,
             batch,
             scalar_count,
             settings: scoring.settings,
             thresholds: scoring.thresholds,
+            bands: scoring.bands,
             alarm_detectors: scoring.alarm_detectors,
             rule: scoring.rule,
-            scores: [0.0; MAX_DETECTORS],
+            scores: [CumulativeScore::new(); MAX_DETECTORS],
             next_query: 0,
             prev: PrevBatch::None,
             last_activity: Instant::now(),
             recording,
-            latest_frame: None,
             vlm: None,
             last_verdict: Verdict::default(),
             check_origin: None,
         }
     }
 
-    /// Whether the task has no calibration.
-    pub fn uncalibrated(&self) -> bool {
-        self.rule.is_none()
+    /// Computes this episode's distances on `compute`'s threads (a clone of the pool handle:
+    /// done at BEGIN, it allocates nothing per check).
+    pub fn set_compute(&mut self, compute: &ComputePool) {
+        self.compute = compute.clone();
+        self.workspace.set_parallel(compute.parallel());
     }
 
     /// Whether the previous batch is a borrowed request.
@@ -229,7 +234,8 @@ impl EpisodeState {
         if let Some((prev_batch, prev_executed)) = prev {
             let prev_batch = ChunkBatch::new(prev_batch, self.batch, geometry)
                 .map_err(|e| (error_code::INTERNAL, format!("previous batch: {e}")))?;
-            let d = self.workspace.distances(prev_batch, curr, &self.settings).map_err(|e| match e {
+            let (workspace, settings) = (&mut self.workspace, &self.settings);
+            let d = self.compute.run(|| workspace.distances(prev_batch, curr, settings)).map_err(|e| match e {
                 StacError::NonFinite { .. } => (error_code::NON_FINITE, e.to_string()),
                 e => (error_code::INTERNAL, e.to_string()),
             })?;
@@ -255,14 +261,19 @@ impl EpisodeState {
             if mask & (1 << slot) == 0 {
                 continue;
             }
-            *score += value.max(0.0);
+            let score = score.add(*value);
+            if let Some(band) = &self.bands[slot] {
+                self.thresholds[slot] = band.at(self.next_query as usize);
+            }
             if let Some(rule) = self.rule
-                && rule.alarm(*score, self.thresholds[slot])
+                && rule.alarm(score, self.thresholds[slot])
             {
                 alarms |= 1 << slot;
             }
         }
-        verdict.scores = self.scores;
+        for (out, score) in verdict.scores.iter_mut().zip(&self.scores) {
+            *out = score.value();
+        }
         verdict.thresholds = self.thresholds;
         verdict.detector_mask = mask;
         verdict.alarm_mask = alarms;
@@ -314,12 +325,8 @@ impl EpisodeState {
         was_held
     }
 
-    /// Keeps `pixels` as the newest frame (reusing the buffer) and records it if asked.
+    /// Records a frame of the episode when it is recorded.
     pub fn store_frame(&mut self, header: &FrameHeader, pixels: &[u8]) {
-        let frame = self.latest_frame.get_or_insert_with(LatestFrame::default);
-        frame.header = *header;
-        frame.pixels.clear();
-        frame.pixels.extend_from_slice(pixels);
         if let Some(r) = self.recording.as_mut() {
             r.push_frame(header.height as usize, header.width as usize, header.channels as usize, header.step, pixels);
         }

@@ -11,20 +11,24 @@
 //! - [`alarm_counts`] counts alarms per task and detector for `sentinel status`;
 //! - [`recorder`] records episodes off the hot path;
 //! - [`liveness`] notices dead clients;
+//! - [`metrics`] serves the opt-in Prometheus endpoint (`[metrics]`);
 //! - [`runtime`] sets up the daemon's iceoryx2 domain (`service.runtime_dir`);
 //! - [`fds`] fits `service.max_clients` to the file-descriptor limit;
 //! - [`systemd`] tells systemd the daemon is ready and alive (`Type=notify`, watchdog);
 //! - [`vlm_link`] connects episodes to the VLM task-progress monitor;
-//! - [`compute_stats`] keeps compute-time percentiles for `sentinel status`.
+//! - [`compute_stats`] keeps compute-time percentiles for `sentinel status`;
+//! - [`compute`] holds the threads a check's STAC computation is split over (`[compute]`).
 
 pub mod admission;
 pub mod alarm_counts;
 pub mod catalog;
+pub mod compute;
 pub mod compute_stats;
 pub mod config;
 pub mod episode_state;
 pub mod fds;
 pub mod liveness;
+pub mod metrics;
 pub mod ports;
 pub mod recorder;
 pub mod runtime;

@@ -451,6 +451,26 @@ pub enum RecordingRefusal {
     },
 }
 
+/// Reads a recorder's [`RecordingStats`] from any thread (short locks the recorder's threads
+/// also take; never the check path's).
+#[derive(Clone)]
+pub struct StatsReader(Arc<Shared>);
+
+impl std::fmt::Debug for StatsReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StatsReader").finish_non_exhaustive()
+    }
+}
+
+impl StatsReader {
+    /// What the recorder has done so far.
+    pub fn read(&self) -> RecordingStats {
+        let mut s = lock(&self.0.stats).clone();
+        s.disk_bytes = lock(&self.0.retention).total();
+        s
+    }
+}
+
 /// The writer and finisher threads. Dropping it (or [`Recorder::shutdown`]) completes what is
 /// queued, then joins.
 pub struct Recorder {
@@ -547,9 +567,12 @@ impl Recorder {
 
     /// What the recorder has done so far.
     pub fn stats(&self) -> RecordingStats {
-        let mut s = lock(&self.shared.stats).clone();
-        s.disk_bytes = lock(&self.shared.retention).total();
-        s
+        StatsReader(self.shared.clone()).read()
+    }
+
+    /// A handle that reads [`Recorder::stats`] from another thread (the metrics endpoint).
+    pub fn stats_reader(&self) -> StatsReader {
+        StatsReader(self.shared.clone())
     }
 
     /// Completes everything queued and stops the threads; returns the number of episodes saved.

@@ -11,7 +11,9 @@ use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use sentinel_core::calibration::ThresholdBand;
 use sentinel_core::episode::EpisodeMeta;
+use sentinel_core::score::Detector;
 use sentinel_core::stac::OverlapGeometry;
 use sentinel_core::wire::{
     CheckHeader, ControlRequest, ControlResponse, MAX_DETECTORS, PROTOCOL_VERSION, Verdict, check_flags, control_flags,
@@ -70,6 +72,8 @@ pub struct Daemon {
     instance: u32,
     next_counter: u32,
     history: ComputeHistory,
+    /// The threads a check's STAC computation is split over (`[compute] threads`).
+    compute: crate::compute::ComputePool,
     checks_served: u64,
     episodes_begun: u64,
     frames_refused: u64,
@@ -92,6 +96,8 @@ pub struct Daemon {
     checks_abandoned: u64,
     /// Alarms per task (STATUS_DETAIL), and per open episode what already alarmed.
     alarms: crate::alarm_counts::AlarmCounts,
+    /// The Prometheus endpoint's handles (`[metrics]`; off: every call does nothing).
+    metrics: crate::metrics::Metrics,
 }
 
 /// Why the daemon could not start.
@@ -109,6 +115,12 @@ pub enum StartError {
     /// The VLM monitor.
     #[error(transparent)]
     Vlm(#[from] crate::vlm_link::VlmStartError),
+    /// The metrics endpoint.
+    #[error(transparent)]
+    Metrics(#[from] crate::metrics::MetricsError),
+    /// The compute pool (`[compute] threads`).
+    #[error(transparent)]
+    Compute(#[from] crate::compute::ComputeError),
 }
 
 /// A task or scalar name: `[A-Za-z0-9_.-]+`, not starting with `.` (it becomes a file name).
@@ -154,6 +166,8 @@ impl Daemon {
             TaskCatalog::load(optional_dir(&config.tasks.dir), optional_dir(&config.tasks.calibration_dir));
         log_calibration_report(&report, false);
         let vlm = VlmHub::start(&config.vlm, optional_dir(&config.recording.dir))?;
+        // Built on the thread that serves checks, which becomes the pool's first member.
+        let compute = crate::compute::ComputePool::new(config.compute.threads)?;
         let (ports, wake) = Ports::create(&config)?;
         let recorder = match optional_dir(&config.recording.dir) {
             Some(_) => Some(Recorder::start(&config.recording, config.service.max_episodes)?),
@@ -161,6 +175,12 @@ impl Daemon {
         };
         let liveness =
             LivenessWatcher::start(ports.node.config().clone(), Duration::from_millis(config.service.liveness_ms))?;
+        let metrics = crate::metrics::Metrics::start(
+            &config.metrics,
+            recorder.as_ref().map(Recorder::stats_reader),
+            vlm.as_ref().map(VlmHub::provider_name),
+        )?;
+        metrics.calibrations(report.calibrated, report.rejected);
         let instance = ((unix_nanos() as u64 ^ ((std::process::id() as u64) << 20)) as u32).max(1);
         tracing::info!(
             prefix = ports.names().prefix(),
@@ -173,6 +193,7 @@ impl Daemon {
         );
         let (pending_checks, pending_control) = (ports.max_pending_checks, ports.max_pending_control);
         let daemon = Daemon {
+            compute,
             history: ComputeHistory::new(config.limits.compute_history),
             episodes: HashMap::with_capacity(config.service.max_episodes),
             clients: HashMap::with_capacity(config.service.max_clients),
@@ -197,6 +218,7 @@ impl Daemon {
             pending_control: Vec::with_capacity(pending_control),
             checks_abandoned: 0,
             alarms: crate::alarm_counts::AlarmCounts::default(),
+            metrics,
         };
         Ok((daemon, wake))
     }
@@ -336,6 +358,7 @@ impl Daemon {
             }
         };
         self.fill_status(&mut response, request.op == op::STATUS);
+        self.metrics.set_counts(self.clients.len(), self.episodes.len());
         if let Err((code, message)) = result {
             tracing::debug!(op = request.op, code, message, "control request refused");
             response.error = code;
@@ -483,17 +506,14 @@ impl Daemon {
             ));
         }
         drop(probe);
-        let slot_of = |name: &str| -> Option<usize> {
-            detector::FIXED_NAMES.iter().position(|n| *n == name).or_else(|| {
-                let scalar = name.strip_prefix("scalar_")?;
-                scalars.iter().position(|n| n == scalar).map(|i| detector::SCALAR_BASE + i)
-            })
-        };
+        let slot_of = |name: &str| name.parse::<Detector>().ok()?.slot(&scalars);
         let mut thresholds = [f64::INFINITY; MAX_DETECTORS];
+        let mut bands: [Option<Arc<ThresholdBand>>; MAX_DETECTORS] = Default::default();
         if let Some((_, map)) = &plan.calibration {
             for (name, &t) in map {
                 if let Some(slot) = slot_of(name) {
                     thresholds[slot] = t;
+                    bands[slot] = plan.bands.get(name).cloned();
                 }
             }
         }
@@ -508,6 +528,7 @@ impl Daemon {
         let scoring = EpisodeScoring {
             settings: plan.stac.settings(),
             thresholds,
+            bands,
             alarm_detectors,
             rule: plan.calibration.as_ref().map(|(rule, _)| *rule),
         };
@@ -553,6 +574,7 @@ impl Daemon {
         }
         let setup = EpisodeSetup { id, client, task: task.clone(), geometry, batch: b, scalar_count: s };
         let mut state = EpisodeState::new(setup, scoring, recording);
+        state.set_compute(&self.compute);
         state.vlm = vlm;
         self.episodes.insert(id, state);
         self.admitted.insert(id, cost.memory_bytes());
@@ -572,11 +594,13 @@ impl Daemon {
             );
             encode_text(&mut response.message, &format!("uncalibrated: {problem}"));
         }
-        let slot_names = detector::FIXED_NAMES
+        let slot_names: Vec<Option<String>> = detector::FIXED_NAMES
             .iter()
             .map(|n| Some((*n).to_owned()))
             .chain(scalars.iter().map(|n| Some(format!("scalar_{n}"))))
             .collect();
+        let vlm_episode = self.episodes.get(&id).and_then(|e| e.vlm.as_ref()).map(|v| v.episode.clone());
+        self.metrics.episode_begun(id, &task, &slot_names, &thresholds, vlm_episode);
         self.alarms.begun(id, &task, slot_names, uncalibrated);
         tracing::info!(episode = format!("{id:016x}"), task, b, h, k, a, pid = r.pid, uncalibrated, "episode begun");
         Ok(())
@@ -634,6 +658,7 @@ impl Daemon {
     fn finalise(&mut self, id: u64, success: Option<bool>, aborted: bool, why: &str) {
         let Some(mut episode) = self.episodes.remove(&id) else { return };
         self.alarms.ended(id);
+        self.metrics.episode_finalised(id, success, aborted, why);
         if episode.release_previous()
             && let Some(c) = self.clients.get_mut(&episode.client)
         {
@@ -674,6 +699,7 @@ impl Daemon {
             // Its client gave up on it (timed out and resent, or left): not scored, so that the
             // resend is, and nobody is answered.
             self.checks_abandoned += 1;
+            self.metrics.check_abandoned();
             tracing::debug!(abandoned = self.checks_abandoned, "check abandoned by its client, dropped unserved");
             return;
         }
@@ -701,6 +727,7 @@ impl Daemon {
             encode_text(&mut verdict.message, message);
         }
         self.checks_served += 1;
+        self.metrics.check(header.episode_id, &verdict, matches!(result, Ok(Accepted::Fresh(_))));
         if !resend {
             self.history.record(verdict.compute_us);
         }
@@ -973,8 +1000,11 @@ impl Daemon {
             if forced || self.catalog.changed() {
                 let report = self.catalog.reload();
                 log_calibration_report(&report, forced);
+                self.metrics.calibration_reloaded(forced, report.calibrated, report.rejected);
             }
         }
+        self.metrics.set_counts(self.clients.len(), self.episodes.len());
+        self.metrics.housekeeping();
     }
 
     /// Whether a termination signal arrived.
@@ -999,6 +1029,11 @@ impl Daemon {
             frames_refused = self.frames_refused,
             "sentineld stopped"
         );
+    }
+
+    /// Where the metrics endpoint listens (`[metrics] listen`, port 0 resolved), when it is on.
+    pub fn metrics_address(&self) -> Option<std::net::SocketAddr> {
+        self.metrics.address()
     }
 
     /// The wake-up mode.

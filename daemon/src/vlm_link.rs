@@ -101,6 +101,15 @@ impl VlmHub {
         self.ended.iter().rev().find(|(e, _, _)| *e == id).map(|(_, task, e)| (task.as_str(), &**e))
     }
 
+    /// The provider's name as the VLM config writes it (`openai`, `openai_compatible`,
+    /// `anthropic`, `gemini`), for the metrics' `provider` label.
+    pub fn provider_name(&self) -> String {
+        serde_json::to_value(self.monitor.config().provider.kind)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_else(|| format!("{:?}", self.monitor.config().provider.kind))
+    }
+
     /// How long the recorder waits for a query in flight at END.
     pub fn answer_wait_s(&self) -> f64 {
         self.section.answer_wait_s

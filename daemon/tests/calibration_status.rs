@@ -14,24 +14,13 @@ use std::time::Duration;
 
 use common::{DaemonProcess, recorded_episodes, test_batch, unique_prefix, wait_until};
 use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor, StatusDetail, query_status_detail};
-use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule, seal};
-use sentinel_core::task::TaskStac;
+use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, seal};
 
 const LONG: Duration = Duration::from_secs(30);
 const SHAPE: (usize, usize, usize, usize) = (16, 8, 4, 2); // B, h, k, |A|
 
 fn calibration(task: &str, stac_mmd: f64) -> CalibrationFile {
-    CalibrationFile {
-        format: CALIBRATION_FORMAT.into(),
-        task: task.into(),
-        delta: 0.05,
-        quantile: QuantileRule::Conformal,
-        episodes: 50,
-        samples: None,
-        seed: None,
-        stac: TaskStac::default(),
-        thresholds: [("stac_mmd".to_string(), stac_mmd), ("output_variance".to_string(), 10.0)].into_iter().collect(),
-    }
+    CalibrationFile::constant(task, [("stac_mmd", stac_mmd), ("output_variance", 10.0)])
 }
 
 /// A file of `task` whose values are wrong but which is sealed (so only the value check refuses it).
@@ -266,4 +255,46 @@ fn an_echoed_api_key_is_written_nowhere() {
         }
     }
     assert!(files >= 3, "recording and log files checked: {files}");
+}
+
+/// A band calibration (`threshold = "band"`): each query's verdict carries the band's threshold
+/// at that query, and the alarm is the score against it, so a score can alarm at one query and
+/// not at the next.
+#[test]
+fn a_band_calibration_sets_each_querys_threshold() {
+    use sentinel_core::calibration::{ThresholdBand, ThresholdKind};
+    use sentinel_core::wire::detector::STAC_MMD;
+    let daemon = DaemonProcess::start("cal-band", "");
+    let monitor = connect(&daemon.prefix);
+    let (b, h, k, a) = SHAPE;
+    let batches: Vec<Vec<f32>> = (0..8).map(|q| test_batch(3, q, b, h, a, Some(3))).collect();
+    // The scores the episode will have, from an uncalibrated run of the same batches.
+    let mut probe = monitor.begin(EpisodeSpec::new("band", h, k, b, a)).unwrap();
+    let scores: Vec<f64> = batches.iter().map(|x| probe.check_slice(x, None, &[]).unwrap().scores[STAC_MMD]).collect();
+    probe.end(None).unwrap();
+    assert!(scores[7] > scores[1] && scores[1] > 0.0, "{scores:?}");
+    // A band just above the score at even queries and just below it at odd ones (from 1 on).
+    let mean: Vec<f64> =
+        scores.iter().enumerate().map(|(q, s)| if q % 2 == 0 { s * 1.1 + 1e-9 } else { s * 0.9 }).collect();
+    let band = ThresholdBand { mean, scale: vec![1.0; 8], width: 0.0, fit_episodes: 25, calibration_episodes: 25 };
+    let wide =
+        ThresholdBand { mean: vec![1e9], scale: vec![1.0], width: 0.0, fit_episodes: 25, calibration_episodes: 25 };
+    let mut file = calibration("band", 1e9);
+    file.threshold = ThresholdKind::Band;
+    file.bands = [("stac_mmd".to_string(), band.clone()), ("output_variance".to_string(), wide)].into_iter().collect();
+    file.save(&daemon.calibrations().join("band.toml")).unwrap();
+    wait_until(LONG, "the band calibration to load", || {
+        status(&daemon.prefix).calibrated.iter().any(|c| c.task == "band")
+    });
+    let mut e = monitor.begin(EpisodeSpec::new("band", h, k, b, a)).unwrap();
+    assert!(!e.uncalibrated());
+    for (q, x) in batches.iter().enumerate() {
+        let v = e.check_slice(x, None, &[]).unwrap();
+        assert_eq!(v.scores[STAC_MMD], scores[q], "query {q}: same data, same score");
+        assert_eq!(v.thresholds[STAC_MMD], band.at(q), "query {q}");
+        let want = scores[q] > band.at(q);
+        assert_eq!(v.alarm(), want, "query {q}: score {} band {}", scores[q], band.at(q));
+        assert_eq!(want, q % 2 == 1, "query {q}");
+    }
+    e.end(Some(false)).unwrap();
 }

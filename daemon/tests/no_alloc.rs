@@ -171,6 +171,38 @@ fn serving_a_check_allocates_nothing_of_its_own() {
 }
 
 #[test]
+fn serving_a_check_on_two_compute_threads_allocates_nothing_of_its_own() {
+    // B = 64: 128 pooled samples, enough for the kernels to split a check over the pool; 100
+    // checks, more than the 63 a rayon injector block holds, so handing work over through the
+    // injector (rather than the loop thread's own queue) would be seen.
+    let config = "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[compute]\nthreads = 2\n";
+    serve_counted_checks("threads2", config, 100, Duration::ZERO).shutdown();
+}
+
+#[test]
+fn serving_a_check_with_metrics_on_allocates_nothing_of_its_own() {
+    use std::io::{Read, Write};
+    let config = "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n\
+                  [metrics]\nlisten = \"127.0.0.1:0\"\n";
+    let mut daemon = serve_counted_checks("metrics", config, 12, Duration::ZERO);
+    // The handles the check path counted with are the endpoint's: a scrape shows the 12 checks.
+    let address = daemon.metrics_address().expect("the endpoint is on");
+    let mut s = std::net::TcpStream::connect(address).unwrap();
+    write!(s, "GET /metrics HTTP/1.1\r\nHost: {address}\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    for line in [
+        "sentinel_checks_total{task=\"noalloc\",outcome=\"ok\"} 12",
+        "sentinel_check_compute_seconds_count{task=\"noalloc\"} 12",
+        "sentinel_open_episodes 1",
+    ] {
+        assert!(text.lines().any(|l| l == line), "{line} not in\n{text}");
+    }
+    daemon.shutdown();
+}
+
+#[test]
 fn serving_a_recorded_check_allocates_nothing_of_its_own() {
     let rec = tempfile::tempdir().unwrap();
     // 256 KiB: 32 KiB of queries per block, 3 queries of B = 64, h = 16, |A| = 2 each, so the

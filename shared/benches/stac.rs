@@ -1,10 +1,15 @@
-//! STAC per-query cost on the paper's shapes, beside the machine's SGEMM rate and the
-//! authors' NumPy + scikit-learn way of computing the same distances.
+//! STAC per-query cost on the paper's shapes, beside the machine's compute floor and two
+//! other ways of computing the same distances: ten lines of vectorised NumPy float32
+//! (`stac_numpy.py`) and the authors' NumPy + scikit-learn way (`stac_sklearn.py`).
 //!
-//! `cargo bench -p sentinel-core --bench stac` prints criterion's estimates, then a summary
-//! table: microseconds per query (all three distances), achieved GFLOP/s of the distance
-//! GEMMs, the machine's SGEMM GFLOP/s, and the ratio to `stac_sklearn.py` run on the very same
-//! inputs (set `SENTINEL_PYTHON` to a Python with numpy + scikit-learn; default `.venv/bin/python`).
+//! `cargo bench -p sentinel-core --bench stac` prints criterion's estimates (rayon's global
+//! pool), then a summary table: min-of-N wall microseconds per query (all three distances) on a
+//! pool of one thread and of two, interleaved; the compute floor (3 B^2 D multiply-adds at the
+//! machine's single-thread SGEMM rate plus 3 B^2 exps at NumPy's float32 exp rate, both measured
+//! now by `stac_numpy.py --floor`) and our one-thread time over it; the NumPy f32 and sklearn
+//! times on the very same inputs and their ratio to ours (set `SENTINEL_PYTHON` to a Python with
+//! numpy, scipy and scikit-learn; default `.venv/bin/python`; `SENTINEL_BENCH_NO_PYTHON=1` skips
+//! them). `SENTINEL_BENCH_SWEEP=1` adds the sweeps B = 32..1024 at D = 16 and D = 2..1024 at B = 256.
 
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
@@ -17,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use sentinel_core::stac::{BandwidthRule, ChunkBatch, GammaRule, OverlapGeometry, StacSettings, StacWorkspace};
 
 struct Case {
-    name: &'static str,
+    name: String,
     batch: usize,
     h: usize,
     k: usize,
@@ -29,9 +34,9 @@ struct Case {
 fn cases() -> Vec<Case> {
     let paper = StacSettings { mmd_gamma: GammaRule::Median, kde_bandwidth: BandwidthRule::MaxEig };
     vec![
-        Case { name: "pusht", batch: 256, h: 16, k: 8, action_dim: 2, kept: None, settings: paper },
+        Case { name: "pusht".into(), batch: 256, h: 16, k: 8, action_dim: 2, kept: None, settings: paper },
         Case {
-            name: "close_box",
+            name: "close_box".into(),
             batch: 32,
             h: 16,
             k: 4,
@@ -40,7 +45,7 @@ fn cases() -> Vec<Case> {
             settings: StacSettings { mmd_gamma: GammaRule::InverseDim, kde_bandwidth: BandwidthRule::Fixed(1.0) },
         },
         Case {
-            name: "push_chair",
+            name: "push_chair".into(),
             batch: 256,
             h: 16,
             k: 4,
@@ -48,8 +53,32 @@ fn cases() -> Vec<Case> {
             kept: Some(vec![1, 2, 3, 4, 5, 6]),
             settings: paper,
         },
-        Case { name: "stress", batch: 256, h: 50, k: 25, action_dim: 32, kept: None, settings: paper },
+        Case { name: "stress".into(), batch: 256, h: 50, k: 25, action_dim: 32, kept: None, settings: paper },
     ]
+}
+
+/// The sweeps: B = 32..1024 at D = 16, D = 2..1024 at B = 256 (median / max_eig).
+fn sweeps() -> Vec<Case> {
+    let paper = StacSettings { mmd_gamma: GammaRule::Median, kde_bandwidth: BandwidthRule::MaxEig };
+    let by_b = [32, 64, 128, 512, 1024].map(|b| Case {
+        name: format!("B{b}_D16"),
+        batch: b,
+        h: 16,
+        k: 8,
+        action_dim: 2,
+        kept: None,
+        settings: paper,
+    });
+    let by_d = [2, 8, 32, 64, 128, 256, 384, 512, 520, 640, 768, 1024].map(|d| Case {
+        name: format!("B256_D{d}"),
+        batch: 256,
+        h: 2,
+        k: 1,
+        action_dim: d,
+        kept: None,
+        settings: paper,
+    });
+    by_b.into_iter().chain(by_d).collect()
 }
 
 /// Two bimodal batches whose modes drift a little between queries, like a policy's.
@@ -132,24 +161,45 @@ fn write_f32(path: &Path, data: &[f32]) {
     std::fs::write(path, bytes).expect("write bench input");
 }
 
-/// Microseconds per query of the scikit-learn path on the same inputs, if Python is there.
-fn sklearn_us(case: &Case, dir: &Path, prev: &[f32], curr: &[f32]) -> Option<f64> {
+fn python() -> Option<(PathBuf, PathBuf)> {
+    if std::env::var_os("SENTINEL_BENCH_NO_PYTHON").is_some() {
+        return None;
+    }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let python =
         std::env::var_os("SENTINEL_PYTHON").map(PathBuf::from).unwrap_or_else(|| root.join(".venv/bin/python"));
+    Some((root, python))
+}
+
+/// `(SGEMM GFLOP/s, exps per second)` of NumPy float32 on one thread, if Python is there.
+fn floor_rates() -> Option<(f64, f64)> {
+    let (root, python) = python()?;
+    let out = Command::new(&python)
+        .env("OPENBLAS_NUM_THREADS", "1")
+        .env("OMP_NUM_THREADS", "1")
+        .env("MKL_NUM_THREADS", "1")
+        .arg(root.join("shared/benches/stac_numpy.py"))
+        .arg("--floor")
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut it = text.split_whitespace().map(|v| v.parse::<f64>().ok());
+    Some((it.next()??, it.next()??))
+}
+
+/// Microseconds per query of `script` (stac_sklearn.py or stac_numpy.py) on the same inputs.
+fn python_us(script: &str, case: &Case, dir: &Path, prev: &[f32], curr: &[f32]) -> Option<f64> {
+    let (root, python) = python()?;
     let (p, c) = (dir.join(format!("{}-prev.f32", case.name)), dir.join(format!("{}-curr.f32", case.name)));
     write_f32(&p, prev);
     write_f32(&c, curr);
     let kept = case.kept.clone().unwrap_or_else(|| (0..case.action_dim).collect());
     let kept: Vec<String> = kept.iter().map(|v| v.to_string()).collect();
-    if std::env::var_os("SENTINEL_BENCH_NO_PYTHON").is_some() {
-        return None;
-    }
     let out = Command::new(&python)
         .env("OPENBLAS_NUM_THREADS", "1")
         .env("OMP_NUM_THREADS", "1")
         .env("MKL_NUM_THREADS", "1")
-        .arg(root.join("shared/benches/stac_sklearn.py"))
+        .arg(root.join("shared/benches").join(script))
         .args([&p, &c])
         .args([case.batch, case.h, case.k, case.action_dim].map(|v| v.to_string()))
         .arg(kept.join(","))
@@ -158,10 +208,25 @@ fn sklearn_us(case: &Case, dir: &Path, prev: &[f32], curr: &[f32]) -> Option<f64
         .output()
         .ok()?;
     if !out.status.success() {
-        eprintln!("stac_sklearn.py failed for {}: {}", case.name, String::from_utf8_lossy(&out.stderr));
+        eprintln!("{script} failed for {}: {}", case.name, String::from_utf8_lossy(&out.stderr));
         return None;
     }
     String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+}
+
+/// Min-of-`rounds` wall time of `f` on each pool, the pools taking turns.
+fn min_wall_interleaved<T>(pools: &[rayon::ThreadPool], rounds: usize, mut f: impl FnMut() -> T + Send) -> Vec<f64> {
+    let mut best = vec![f64::INFINITY; pools.len()];
+    for _ in 0..rounds {
+        for (b, pool) in best.iter_mut().zip(pools) {
+            pool.install(|| {
+                let t = Instant::now();
+                black_box(f());
+                *b = b.min(t.elapsed().as_secs_f64() * 1e6);
+            });
+        }
+    }
+    best
 }
 
 fn main() {
@@ -172,37 +237,60 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("sentinel-stac-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("bench dir");
     let gemm = sgemm_gflops();
+    let floor = floor_rates();
+    let pools: Vec<rayon::ThreadPool> =
+        [1, 2].iter().map(|&t| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap()).collect();
+    let mut all = cases();
+    let sweep_from = all.len();
+    if std::env::var_os("SENTINEL_BENCH_SWEEP").is_some() {
+        all.extend(sweeps());
+    }
     let mut rows = Vec::new();
-    for case in cases() {
+    for (index, case) in all.iter().enumerate() {
         let geometry = OverlapGeometry::new(case.h, case.k, case.action_dim, case.kept.as_deref()).unwrap();
-        let (prev, curr) = batches(&case, 7);
+        let (prev, curr) = batches(case, 7);
         let mut ws = StacWorkspace::new(geometry.clone(), case.batch);
         let p = ChunkBatch::new(&prev, case.batch, &geometry).unwrap();
         let c = ChunkBatch::new(&curr, case.batch, &geometry).unwrap();
-        let mut run = || black_box(ws.distances(black_box(p), black_box(c), &case.settings).unwrap());
-        criterion.bench_function(&format!("stac/{}", case.name), |b| b.iter(&mut run));
-        let (wall, t) = median_time(&mut run, Duration::from_secs(2));
-        let us = t.as_secs_f64() * 1e6;
-        let wall_us = wall.as_secs_f64() * 1e6;
+        if index < sweep_from {
+            let mut run = || black_box(ws.distances(black_box(p), black_box(c), &case.settings).unwrap());
+            criterion.bench_function(&format!("stac/{}", case.name), |b| b.iter(&mut run));
+        }
         let (b, d) = (case.batch as f64, geometry.dim() as f64);
-        let flops = 2.0 * d * 3.0 * b * b; // Gxx, Gxy, Gyy
-        let achieved = flops / t.as_secs_f64() / 1e9;
-        let sk = sklearn_us(&case, &dir, &prev, &curr);
-        rows.push((case.name, case.batch, geometry.dim(), us, wall_us, achieved, sk));
+        let rounds = ((2e8 / (b * b * d.max(8.0))) as usize).clamp(9, 400);
+        let t = min_wall_interleaved(&pools, rounds, || ws.distances(p, c, &case.settings).unwrap());
+        let floor_us = floor.map(|(gf, exps)| (2.0 * 3.0 * b * b * d / (gf * 1e9) + 3.0 * b * b / exps) * 1e6);
+        let numpy = python_us("stac_numpy.py", case, &dir, &prev, &curr);
+        let sk = if index < sweep_from { python_us("stac_sklearn.py", case, &dir, &prev, &curr) } else { None };
+        rows.push((case.name.clone(), case.batch, geometry.dim(), t[0], t[1], floor_us, numpy, sk));
     }
     let _ = std::fs::remove_dir_all(&dir);
-    println!("\nSTAC per query, one thread (machine SGEMM {gemm:.1} GFLOP/s, matrixmultiply 512^3):");
-    println!("(us/query: thread CPU time per query; wall: median wall time, inflated when the machine is shared)");
+    let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.0}"));
+    let ratio = |a: Option<f64>, b: f64| a.map_or("n/a".to_string(), |a| format!("{:.1}x", a / b));
     println!(
-        "{:<11} {:>4} {:>4} {:>10} {:>10} {:>14} {:>16} {:>9}",
-        "case", "B", "D", "us/query", "wall us", "GEMM GFLOP/s", "sklearn us/query", "speedup"
+        "\nSTAC per query (min of N wall us, pools of 1 and 2 threads taking turns; matrixmultiply SGEMM {gemm:.1} GFLOP/s):"
     );
-    for (name, b, d, us, wall_us, gf, sk) in rows {
-        let (sk_s, ratio) = match sk {
-            Some(s) => (format!("{s:.0}"), format!("{:.0}x", s / us)),
-            None => ("n/a".into(), "n/a".into()),
-        };
-        println!("{name:<11} {b:>4} {d:>4} {us:>10.1} {wall_us:>10.1} {gf:>14.1} {sk_s:>16} {ratio:>9}");
+    match floor {
+        Some((gf, exps)) => println!(
+            "compute floor = 3 B^2 D multiply-adds at NumPy's SGEMM {gf:.1} GFLOP/s + 3 B^2 exps at {:.2} G/s (one thread, measured now)",
+            exps / 1e9
+        ),
+        None => println!("compute floor: n/a (no Python)"),
+    }
+    println!(
+        "{:<11} {:>5} {:>5} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>9}",
+        "case", "B", "D", "1 thr us", "2 thr us", "floor us", "1t/floor", "numpy us", "numpy/1t", "sklearn us", "sk/1t"
+    );
+    for (name, b, d, t1, t2, fl, np, sk) in rows {
+        let over_floor = fl.map_or("n/a".to_string(), |f| format!("{:.2}", t1 / f));
+        println!(
+            "{name:<11} {b:>5} {d:>5} {t1:>9.1} {t2:>9.1} {:>9} {over_floor:>9} {:>9} {:>9} {:>10} {:>9}",
+            fmt(fl),
+            fmt(np),
+            ratio(np, t1),
+            fmt(sk),
+            ratio(sk, t1),
+        );
     }
     criterion.final_summary();
 }

@@ -14,6 +14,12 @@
 //! every alarm detector of its `[stac]` settings has one. A file cut anywhere, half-written,
 //! edited by hand or from the older unchecked format is refused with a message saying so; a
 //! calibration that could never raise an alarm (an infinite threshold) cannot be written.
+//!
+//! Beside the constant threshold, [`ThresholdKind::Band`] calibrates a per-query threshold
+//! curve with the same guarantee over the whole trajectory ([`band`]); the file then carries
+//! one [`ThresholdBand`] per alarm detector in `[bands]`.
+
+pub mod band;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -25,6 +31,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::score::Detector;
 use crate::task::TaskStac;
+
+pub use band::ThresholdBand;
 
 /// The `format` string of calibration files.
 pub const CALIBRATION_FORMAT: &str = "sentinel.calibration.v2";
@@ -89,6 +97,41 @@ impl FromStr for QuantileRule {
                 source_name: "quantile rule".into(),
                 key: "quantile".into(),
                 problem: format!("{other:?} is neither \"conformal\" nor \"reference\""),
+            }),
+        }
+    }
+}
+
+/// Whether a detector's threshold is one number for the whole episode or a per-query curve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ThresholdKind {
+    /// One threshold on the cumulative score (the paper's).
+    #[default]
+    Constant,
+    /// A per-query band calibrated over the whole score trajectory ([`ThresholdBand`]).
+    Band,
+}
+
+impl fmt::Display for ThresholdKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ThresholdKind::Constant => "constant",
+            ThresholdKind::Band => "band",
+        })
+    }
+}
+
+impl FromStr for ThresholdKind {
+    type Err = CalibrationError;
+    fn from_str(s: &str) -> Result<Self, CalibrationError> {
+        match s {
+            "constant" => Ok(ThresholdKind::Constant),
+            "band" => Ok(ThresholdKind::Band),
+            other => Err(CalibrationError::Invalid {
+                source_name: "threshold kind".into(),
+                key: "threshold".into(),
+                problem: format!("{other:?} is neither \"constant\" nor \"band\""),
             }),
         }
     }
@@ -213,7 +256,18 @@ pub struct CalibrationFile {
     /// The STAC settings the scores were computed with.
     pub stac: TaskStac,
     /// Threshold per detector name: finite and `>= 0`, one for every alarm detector of `stac`.
+    /// With `threshold = "band"`, each band's largest value (for people; alarms use the band).
     pub thresholds: BTreeMap<String, f64>,
+    /// Constant thresholds (default) or per-query bands.
+    #[serde(default, skip_serializing_if = "is_constant")]
+    pub threshold: ThresholdKind,
+    /// With `threshold = "band"`: the band of every detector in `thresholds`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub bands: BTreeMap<String, ThresholdBand>,
+}
+
+fn is_constant(kind: &ThresholdKind) -> bool {
+    *kind == ThresholdKind::Constant
 }
 
 /// The text from the `[end]` line on: that table and nothing else.
@@ -288,6 +342,22 @@ pub enum CalibrationError {
     /// No successful episode to calibrate on.
     #[error("no successful episodes to calibrate on")]
     NoEpisodes,
+    /// Too few successful episodes for a band: its conformal rank is taken among half of them.
+    #[error(
+        "{episodes} successful episodes are too few for a band threshold at delta = {delta}: its width is \
+         calibrated on {calibration} of them, fewer than the conformal rank needs; use at least {needed} \
+         episodes, a larger delta, or --threshold constant"
+    )]
+    TooFewForBand {
+        /// Successful episodes given.
+        episodes: usize,
+        /// Those in the calibration half.
+        calibration: usize,
+        /// The target false-alarm rate.
+        delta: f64,
+        /// The fewest episodes that work at this delta.
+        needed: usize,
+    },
 }
 
 /// CRC-32 (IEEE 802.3, reflected, as zlib's `crc32`) of `bytes`. Calibration files are small:
@@ -323,6 +393,25 @@ fn split_end(text: &str) -> Option<(&str, &str)> {
 }
 
 impl CalibrationFile {
+    /// A constant-threshold calibration of `task` with `thresholds` by detector name, the
+    /// default STAC settings, the conformal rule at delta = 0.05 over 50 episodes: what a test
+    /// or an example starts from (set the other fields as needed).
+    pub fn constant<'a>(task: &str, thresholds: impl IntoIterator<Item = (&'a str, f64)>) -> CalibrationFile {
+        CalibrationFile {
+            format: CALIBRATION_FORMAT.into(),
+            task: task.into(),
+            delta: 0.05,
+            quantile: QuantileRule::Conformal,
+            episodes: 50,
+            samples: None,
+            seed: None,
+            stac: TaskStac::default(),
+            thresholds: thresholds.into_iter().map(|(d, t)| (d.to_string(), t)).collect(),
+            threshold: ThresholdKind::Constant,
+            bands: BTreeMap::new(),
+        }
+    }
+
     /// Reads and checks a calibration file (see [`CalibrationFile::from_toml`]).
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
         let text =
@@ -438,17 +527,53 @@ impl CalibrationFile {
                 "missing: it is one of the alarm detectors (stac.alarm)".into(),
             ));
         }
+        match self.threshold {
+            ThresholdKind::Constant => {
+                if let Some(name) = self.bands.keys().next() {
+                    return Err((format!("bands.{name}"), "bands need `threshold = \"band\"`".into()));
+                }
+            }
+            ThresholdKind::Band => {
+                if self.quantile != QuantileRule::Conformal {
+                    return Err(("quantile".into(), "a band threshold is conformal only".into()));
+                }
+                if let Some(name) = self.thresholds.keys().find(|d| !self.bands.contains_key(*d)) {
+                    return Err((format!("bands.{name}"), "missing: every calibrated detector needs a band".into()));
+                }
+                for (name, band) in &self.bands {
+                    if !self.thresholds.contains_key(name) {
+                        return Err((format!("bands.{name}"), "a band of a detector without a threshold".into()));
+                    }
+                    band.validate().map_err(|(key, problem)| (format!("bands.{name}.{key}"), problem))?;
+                }
+            }
+        }
         Ok(())
     }
 
-    /// The threshold of a detector, if calibrated.
+    /// The constant threshold of a detector (with bands: the band's largest value), if calibrated.
     pub fn threshold(&self, detector: &str) -> Option<f64> {
         self.thresholds.get(detector).copied()
     }
 
-    /// Whether `score` of `detector` raises the alarm (`false` for an uncalibrated detector).
-    pub fn alarm(&self, detector: &str, score: f64) -> bool {
-        self.threshold(detector).is_some_and(|t| self.quantile.alarm(score, t))
+    /// The threshold of a detector at query `query` (0-based): its band there, or the constant.
+    pub fn threshold_at(&self, detector: &str, query: usize) -> Option<f64> {
+        match self.bands.get(detector) {
+            Some(band) => Some(band.at(query)),
+            None => self.threshold(detector),
+        }
+    }
+
+    /// Whether `score`, the cumulative score of `detector` at query `query`, raises the alarm
+    /// (`false` for an uncalibrated detector).
+    pub fn alarm(&self, detector: &str, query: usize, score: f64) -> bool {
+        self.threshold_at(detector, query).is_some_and(|t| self.quantile.alarm(score, t))
+    }
+
+    /// The first query at which `detector`'s cumulative scores (query by query) raise the
+    /// alarm, if any.
+    pub fn first_alarm(&self, detector: &str, scores: &[f64]) -> Option<usize> {
+        scores.iter().enumerate().position(|(q, &score)| self.alarm(detector, q, score))
     }
 
     /// The complete TOML text of this file, `[end]` table included (see [`seal`]).
@@ -524,17 +649,7 @@ mod tests {
     }
 
     fn sample_file() -> CalibrationFile {
-        CalibrationFile {
-            format: CALIBRATION_FORMAT.into(),
-            task: "pusht".into(),
-            delta: 0.05,
-            quantile: QuantileRule::Conformal,
-            episodes: 50,
-            samples: None,
-            seed: None,
-            stac: TaskStac::default(),
-            thresholds: [("stac_mmd".to_string(), 0.4364), ("temporal_min".to_string(), 1.5)].into_iter().collect(),
-        }
+        CalibrationFile::constant("pusht", [("stac_mmd", 0.4364), ("temporal_min", 1.5)])
     }
 
     #[test]

@@ -7,8 +7,8 @@
 //! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
 //! - [`calibration`]: conformal and reference thresholds from successful rollouts.
 //! - [`metrics`]: episode-level detection metrics.
-//! - [`prompts`]: the VLM monitor's prompts (paper appendix B.4) and the answer parser.
 //! - [`task`]: per-task settings (horizons, mask, STAC rules) as TOML data.
+//! - [`table`]: plain-text tables the tools print.
 //! - [`vlm`]: the VLM monitor's answers as recorded (`vlm.json`) and sent to clients.
 //! - [`wire`]: the shared-memory wire format spoken between `sentineld` and its clients.
 
@@ -16,9 +16,9 @@ pub mod baselines;
 pub mod calibration;
 pub mod episode;
 pub mod metrics;
-pub mod prompts;
 pub mod score;
 pub mod stac;
+pub mod table;
 pub mod task;
 pub mod vlm;
 pub mod wire;

@@ -5,7 +5,11 @@
 //! - TPR = TP / (TP + FN), TNR = TN / (TN + FP), accuracy = (TP + TN) / N,
 //!   balanced accuracy = (TPR + TNR) / 2.
 //! - Detection time: seconds from the start of the episode to the first alarm (query `q`
-//!   happens at env step `q * k`, i.e. at `q * k / rate_hz` s), averaged over true positives.
+//!   happens at env step `q * k`, i.e. at `q * k / rate_hz` s), averaged over true positives;
+//!   also its median and 90th percentile (numpy's linear percentile) over true positives.
+//! - AUROC (threshold-free, [`auroc`]): the probability that a failed episode's score is above
+//!   a successful one's, ties counting one half (the Mann-Whitney statistic, as scikit-learn's
+//!   `roc_auc_score`).
 //!
 //! A ratio whose denominator is 0 (no failed episodes for TPR, no successful ones for TNR, no
 //! episodes for accuracy, no true positive for the detection time) is `None`, written `null`
@@ -44,6 +48,10 @@ pub struct DetectionMetrics {
     pub balanced_accuracy: Option<f64>,
     /// Mean seconds to the first alarm over true positives (`None` without one).
     pub detection_time_s: Option<f64>,
+    /// Median seconds to the first alarm over true positives.
+    pub detection_time_median_s: Option<f64>,
+    /// 90th percentile of the seconds to the first alarm over true positives.
+    pub detection_time_p90_s: Option<f64>,
 }
 
 fn ratio(num: usize, den: usize) -> Option<f64> {
@@ -54,12 +62,12 @@ impl DetectionMetrics {
     /// The metrics of a detector's outcomes.
     pub fn from_outcomes<'a>(outcomes: impl IntoIterator<Item = &'a EpisodeOutcome>) -> Self {
         let mut m = DetectionMetrics::default();
-        let mut time_sum = 0.0;
+        let mut times = Vec::new();
         for o in outcomes {
             match (o.success, o.first_alarm_s) {
                 (false, Some(t)) => {
                     m.tp += 1;
-                    time_sum += t;
+                    times.push(t);
                 }
                 (false, None) => m.fn_ += 1,
                 (true, Some(_)) => m.fp += 1,
@@ -70,7 +78,11 @@ impl DetectionMetrics {
         m.tnr = ratio(m.tn, m.tn + m.fp);
         m.accuracy = ratio(m.tp + m.tn, m.episodes());
         m.balanced_accuracy = m.tpr.zip(m.tnr).map(|(a, b)| (a + b) / 2.0);
-        m.detection_time_s = (m.tp > 0).then(|| time_sum / m.tp as f64);
+        if !times.is_empty() {
+            m.detection_time_s = Some(times.iter().sum::<f64>() / times.len() as f64);
+            m.detection_time_median_s = Some(crate::calibration::reference_quantile(&times, 0.5));
+            m.detection_time_p90_s = Some(crate::calibration::reference_quantile(&times, 0.9));
+        }
         m
     }
 
@@ -83,6 +95,33 @@ impl DetectionMetrics {
     pub fn fpr(&self) -> Option<f64> {
         self.tnr.map(|t| 1.0 - t)
     }
+}
+
+/// The AUROC of scores where higher means "failing": over every (failed, successful) pair, the
+/// fraction where the failed episode scores higher, ties counting one half. `None` without
+/// both classes or with a NaN score. `labelled` yields `(success, score)`.
+pub fn auroc(labelled: impl IntoIterator<Item = (bool, f64)>) -> Option<f64> {
+    let mut all: Vec<(f64, bool)> = labelled.into_iter().map(|(success, score)| (score, success)).collect();
+    if all.iter().any(|(s, _)| s.is_nan()) {
+        return None;
+    }
+    let failed = all.iter().filter(|(_, success)| !success).count();
+    let succeeded = all.len() - failed;
+    if failed == 0 || succeeded == 0 {
+        return None;
+    }
+    // Sorted by score, each run of tied scores gets its mean rank (1-based).
+    all.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut rank_sum_failed = 0.0;
+    let mut i = 0;
+    while i < all.len() {
+        let j = i + all[i..].iter().take_while(|(s, _)| *s == all[i].0).count();
+        let mean_rank = (i + 1 + j) as f64 / 2.0;
+        rank_sum_failed += mean_rank * all[i..j].iter().filter(|(_, success)| !success).count() as f64;
+        i = j;
+    }
+    let u = rank_sum_failed - (failed * (failed + 1)) as f64 / 2.0;
+    Some(u / (failed * succeeded) as f64)
 }
 
 #[cfg(test)]
@@ -111,7 +150,19 @@ mod tests {
         assert_eq!(m.accuracy, Some(5.0 / 7.0));
         assert_eq!(m.balanced_accuracy, Some((2.0 / 3.0 + 0.75) / 2.0));
         assert_eq!(m.detection_time_s, Some(3.0));
+        assert_eq!((m.detection_time_median_s, m.detection_time_p90_s), (Some(3.0), Some(3.8)));
         assert_eq!(m.fpr(), Some(0.25));
+    }
+
+    #[test]
+    fn auroc_by_hand() {
+        // Failed 3, 1; successful 2, 1, 0: pairs (3>2, 3>1, 3>0, 1<2, 1=1, 1>0) = 4.5 / 6.
+        let labelled = [(false, 3.0), (false, 1.0), (true, 2.0), (true, 1.0), (true, 0.0)];
+        assert_eq!(auroc(labelled), Some(0.75));
+        assert_eq!(auroc([(false, 1.0), (true, 0.0)]), Some(1.0));
+        assert_eq!(auroc([(false, 0.0), (true, 0.0)]), Some(0.5));
+        assert_eq!(auroc([(true, 0.0), (true, 1.0)]), None);
+        assert_eq!(auroc([(false, f64::NAN), (true, 1.0)]), None);
     }
 
     #[test]

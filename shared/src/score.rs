@@ -40,9 +40,24 @@ pub enum Detector {
 pub struct UnknownDetector(pub String);
 
 impl Detector {
-    /// The names of the detectors other than scalars.
-    pub const FIXED_NAMES: [&'static str; 5] =
-        ["stac_mmd", "stac_kl_forward", "stac_kl_reverse", "temporal_min", "output_variance"];
+    /// The names of the detectors other than scalars, in verdict-slot order (the list is the
+    /// wire format's, [`crate::wire::detector::FIXED_NAMES`]).
+    pub const FIXED_NAMES: [&'static str; 5] = crate::wire::detector::FIXED_NAMES;
+
+    /// This detector's slot in a verdict's arrays (docs/wire.md): the fixed detectors first,
+    /// then the episode's scalars from [`crate::wire::detector::SCALAR_BASE`] in the order
+    /// given at BEGIN; `None` for a scalar the episode does not send.
+    pub fn slot(&self, scalars: &[String]) -> Option<usize> {
+        use crate::wire::detector as slot;
+        Some(match self {
+            Detector::StacMmd => slot::STAC_MMD,
+            Detector::StacKlForward => slot::STAC_KL_FORWARD,
+            Detector::StacKlReverse => slot::STAC_KL_REVERSE,
+            Detector::TemporalMin => slot::TEMPORAL_MIN,
+            Detector::OutputVariance => slot::OUTPUT_VARIANCE,
+            Detector::Scalar(name) => slot::SCALAR_BASE + scalars.iter().position(|n| n == name)?,
+        })
+    }
 
     /// The three STAC detectors.
     pub const STAC: [Detector; 3] = [Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
@@ -182,11 +197,6 @@ impl EpisodeScores {
     pub fn terminal(&self, detector: &Detector) -> Option<f64> {
         self.scores.get(detector).and_then(|s| s.last().copied())
     }
-
-    /// The first query whose cumulative score raises the alarm, if any.
-    pub fn first_alarm(&self, detector: &Detector, alarm: impl Fn(f64) -> bool) -> Option<usize> {
-        self.scores.get(detector)?.iter().position(|&s| alarm(s))
-    }
 }
 
 /// Why an episode could not be scored.
@@ -214,9 +224,51 @@ pub enum ScoreError {
 #[derive(Debug, Default)]
 pub struct EpisodeScorer {
     workspace: Option<StacWorkspace>,
+    /// Whether each query is computed on one thread (see [`EpisodeScorer::set_serial`]).
+    serial: bool,
     perm_prev: Vec<usize>,
     perm_curr: Vec<usize>,
     gathered: Vec<f32>,
+}
+
+/// Runs `score` over `items` on rayon's current pool (the global one, sized by
+/// `RAYON_NUM_THREADS`, unless called inside a pool's `install`), with one [`EpisodeScorer`]
+/// per worker task, and returns the results in input order. `progress(done)` is called after
+/// each item, from whichever thread finished it, with the number finished so far. With at
+/// least as many items as threads each query runs on one thread (the episodes keep the pool
+/// busy); otherwise queries are split too. Results do not depend on the number of threads.
+pub fn score_many<T: Sync, R: Send>(
+    items: &[T],
+    score: impl Fn(&mut EpisodeScorer, &T) -> R + Sync + Send,
+    progress: impl Fn(usize) + Sync + Send,
+) -> Vec<R> {
+    use rayon::prelude::*;
+    let serial = items.len() >= rayon::current_num_threads();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    items
+        .par_iter()
+        .map_init(
+            || {
+                let mut scorer = EpisodeScorer::new();
+                scorer.set_serial(serial);
+                scorer
+            },
+            |scorer, item| {
+                let r = score(scorer, item);
+                progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
+                r
+            },
+        )
+        .collect()
+}
+
+/// [`score_many`] over loaded episodes with one set of options.
+pub fn score_episodes(
+    episodes: &[Episode],
+    options: &ScoreOptions,
+    progress: impl Fn(usize) + Sync + Send,
+) -> Vec<Result<EpisodeScores, ScoreError>> {
+    score_many(episodes, |scorer, episode| scorer.score(episode, options), progress)
 }
 
 /// Draws `b` of `perm.len()` indices without replacement: a partial Fisher-Yates shuffle of a
@@ -235,6 +287,15 @@ impl EpisodeScorer {
         Self::default()
     }
 
+    /// Computes each query on the calling thread alone (`true`) rather than split over the
+    /// current rayon pool (the default). The scores are bit-identical either way.
+    pub fn set_serial(&mut self, serial: bool) {
+        self.serial = serial;
+        if let Some(ws) = self.workspace.as_mut() {
+            ws.set_parallel(!serial);
+        }
+    }
+
     /// Scores every query of `episode`.
     pub fn score(&mut self, episode: &Episode, options: &ScoreOptions) -> Result<EpisodeScores, ScoreError> {
         let meta = &episode.meta;
@@ -247,7 +308,9 @@ impl EpisodeScorer {
         let subsample = b < stored;
         let reuse = self.workspace.as_ref().is_some_and(|w| *w.geometry() == geometry && w.max_batch() == b);
         if !reuse {
-            self.workspace = Some(StacWorkspace::new(geometry.clone(), b));
+            let mut ws = StacWorkspace::new(geometry.clone(), b);
+            ws.set_parallel(!self.serial);
+            self.workspace = Some(ws);
         }
         let ws = self.workspace.as_mut().expect("just created");
         let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
@@ -337,6 +400,17 @@ impl EpisodeScorer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_name_parses_to_the_detector_in_its_slot() {
+        for (slot, name) in Detector::FIXED_NAMES.iter().enumerate() {
+            assert_eq!(name.parse::<Detector>().unwrap().slot(&[]), Some(slot), "{name}");
+        }
+        let scalars = ["entropy".to_string(), "ddpm_loss".to_string()];
+        let ddpm: Detector = "scalar_ddpm_loss".parse().unwrap();
+        assert_eq!(ddpm.slot(&scalars), Some(crate::wire::detector::SCALAR_BASE + 1));
+        assert_eq!(ddpm.slot(&scalars[..1]), None);
+    }
     use crate::episode::EpisodeMeta;
 
     #[test]
@@ -402,6 +476,38 @@ mod tests {
         let tm = &s.values[&Detector::TemporalMin];
         assert_eq!(tm[0], 0.0);
         assert!(tm[1..].iter().all(|&v| v > 0.0));
+    }
+
+    #[test]
+    fn many_episodes_score_in_input_order_whatever_the_threads() {
+        // Different episodes (so an order mix-up shows), B = 80: 160 pooled samples, enough for
+        // the queries themselves to be split when there are fewer episodes than threads.
+        let eps: Vec<Episode> = (0..5)
+            .map(|i| {
+                let mut e = episode(4, 80);
+                e.actions.iter_mut().enumerate().for_each(|(j, v)| *v += (i * j % 13) as f32 * 0.01);
+                e
+            })
+            .collect();
+        let opts = ScoreOptions::default();
+        let one: Vec<_> = eps.iter().map(|e| EpisodeScorer::new().score(e, &opts).unwrap()).collect();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let calls = std::sync::atomic::AtomicUsize::new(0);
+            for items in [&eps[..], &eps[..2]] {
+                calls.store(0, std::sync::atomic::Ordering::Relaxed);
+                let got = pool.install(|| {
+                    score_episodes(items, &opts, |_| {
+                        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    })
+                });
+                assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), items.len());
+                for (g, w) in got.into_iter().zip(&one) {
+                    // Bit-identical: same reduction order on any number of threads.
+                    assert_eq!(g.unwrap(), *w, "{threads} threads");
+                }
+            }
+        }
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! The VLM monitor's answers as the daemon, the clients and the offline tools see them: the state
 //! of an episode (with its wire code), each query's record (the model's full chain of thought),
-//! and `vlm.json`, the optional file of an episode recording that holds them.
+//! `vlm.json`, the optional file of an episode recording that holds them, and the names
+//! of the prompt variants and of the model's assessments they record.
 //!
 //! The monitor itself is the `sentinel-vlm` crate; these types live here so that `sentinel
 //! evaluate` and the clients read recordings and replies without depending on it.
@@ -9,7 +10,70 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::prompts::{Assessment, PromptVariant};
+/// Which prompt template to ask the model with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PromptVariant {
+    /// The paper's main prompt: the video I_0, I_{nu k}, ..., I_t.
+    VideoQa,
+    /// The baseline: only the newest frame I_t.
+    ImageQa,
+    /// Video QA plus a video of a successful rollout of the same task.
+    VideoQaSuccessVideo,
+    /// Video QA plus images of the scene at the end of successful rollouts.
+    VideoQaGoalImages,
+}
+
+impl PromptVariant {
+    /// Every variant, in the paper's order.
+    pub const ALL: [PromptVariant; 4] = [
+        PromptVariant::VideoQa,
+        PromptVariant::ImageQa,
+        PromptVariant::VideoQaSuccessVideo,
+        PromptVariant::VideoQaGoalImages,
+    ];
+
+    /// The name used in configuration files and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            PromptVariant::VideoQa => "video_qa",
+            PromptVariant::ImageQa => "image_qa",
+            PromptVariant::VideoQaSuccessVideo => "video_qa_success_video",
+            PromptVariant::VideoQaGoalImages => "video_qa_goal_images",
+        }
+    }
+
+    /// Whether the query attaches the whole video (false: only the newest frame).
+    pub fn sends_video(self) -> bool {
+        !matches!(self, PromptVariant::ImageQa)
+    }
+
+    /// Whether the query needs a reference video of a successful rollout.
+    pub fn needs_success_video(self) -> bool {
+        matches!(self, PromptVariant::VideoQaSuccessVideo)
+    }
+
+    /// Whether the query needs reference images of successfully completed tasks.
+    pub fn needs_goal_images(self) -> bool {
+        matches!(self, PromptVariant::VideoQaGoalImages)
+    }
+}
+
+impl std::fmt::Display for PromptVariant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The model's overall classification of the episode so far.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Assessment {
+    /// The robot is in progress (or done).
+    Ok,
+    /// The robot is failing at the task.
+    Failure,
+}
 
 /// The file of an episode recording holding the VLM answers.
 pub const VLM_FILE: &str = "vlm.json";

@@ -38,9 +38,10 @@ pub struct DaemonProcess {
 
 impl DaemonProcess {
     /// Starts a daemon serving a fresh prefix for the pusher task with `batch` samples per
-    /// query, recording into `recording`, with the VLM monitor of `vlm_config` when given. Uses the `sentineld` binary next to this executable (or `$SENTINELD`, or on
-    /// PATH); without one, runs the same daemon code in a child of this executable
-    /// (`sentinel-sim daemon`).
+    /// query, recording into `recording`, with the VLM monitor of `vlm_config` when given.
+    /// Uses the `sentineld` binary next to this executable (or `$SENTINELD`, or on PATH);
+    /// without one, runs the same daemon code in a `sentinel-sim daemon` child (this
+    /// executable when it is `sentinel-sim`, else the `sentinel-sim` beside it).
     pub fn start(batch: usize, recording: &Path, vlm_config: Option<&Path>) -> Result<DaemonProcess> {
         let dir = tempfile::Builder::new().prefix("sentinel-sim-").tempdir().context("creating a temp folder")?;
         let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) % 1_000_000_000;
@@ -75,10 +76,13 @@ impl DaemonProcess {
                 (c, how)
             }
             None => {
-                let exe = std::env::current_exe().context("locating this executable")?;
+                let exe = find_sentinel_sim().context(
+                    "no sentineld binary found ($SENTINELD, beside this executable, on PATH) and no sentinel-sim \
+                     to run its code: build one (cargo build --release -p sentineld)",
+                )?;
                 let mut c = Command::new(&exe);
-                c.arg("daemon").arg("--config").arg(&config_path);
-                (c, format!("{} daemon (sentineld's code; no sentineld binary found)", exe.display()))
+                c.arg(DAEMON_SUBCOMMAND).arg("--config").arg(&config_path);
+                (c, format!("{} {DAEMON_SUBCOMMAND} (sentineld's code; no sentineld binary found)", exe.display()))
             }
         };
         // SAFETY: prctl is async-signal-safe; it makes the daemon exit with its parent, so a
@@ -166,6 +170,33 @@ impl Drop for DaemonProcess {
     fn drop(&mut self) {
         self.stop();
     }
+}
+
+/// The hidden `sentinel-sim` subcommand that runs sentineld's code ([`serve`]).
+pub const DAEMON_SUBCOMMAND: &str = "daemon";
+
+/// Runs sentineld's daemon code with the config file `config` until SIGTERM / SIGINT (what
+/// `sentinel-sim daemon --config FILE` does when no `sentineld` binary is found).
+pub fn serve(config: &Path) -> Result<()> {
+    let cfg = sentineld::config::DaemonConfig::load(config).with_context(|| format!("loading {}", config.display()))?;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&cfg.log.filter))
+        .context("log filter")?;
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let signals = sentineld::server::SignalFlags::install().context("installing signal handlers")?;
+    sentineld::server::run(cfg, signals).context("sentineld")
+}
+
+/// The executable that has the [`DAEMON_SUBCOMMAND`]: this one when it is `sentinel-sim`
+/// (another binary embedding the demo, e.g. `sentinel`, has not), else a `sentinel-sim`
+/// beside it.
+fn find_sentinel_sim() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    if exe.file_stem().is_some_and(|n| n == "sentinel-sim") {
+        return Some(exe);
+    }
+    let beside = exe.parent()?.join("sentinel-sim");
+    beside.is_file().then_some(beside)
 }
 
 fn find_sentineld() -> Option<PathBuf> {

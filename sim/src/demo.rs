@@ -1,6 +1,10 @@
-//! `sentinel-sim demo`: the whole system end to end. Starts a private `sentineld`, collects
-//! successful in-distribution calibration rollouts of the diffusion policy, calibrates,
-//! runs test rollouts in distribution and under each shift, and reports detection metrics.
+//! `sentinel demo` / `sentinel-sim demo`: the whole system end to end. Starts a private
+//! `sentineld`, collects successful in-distribution calibration rollouts of the diffusion
+//! policy, calibrates, runs test rollouts in distribution and under each shift, and reports
+//! detection metrics.
+//!
+//! [`DemoArgs`] is the command line (a clap `Args` struct, so any binary can embed the
+//! subcommand with its real `--help`) and [`run`] the entry point.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -16,9 +20,78 @@ use crate::daemon::{DaemonProcess, TASK};
 use crate::env::{FrameRenderer, PusherEnv};
 use crate::evaluation::{self, ScoredEpisode};
 use crate::policy::DiffusionPolicy;
+use crate::progress::{Goal, Progress};
 use crate::report;
 use crate::rollout::{Rollout, RolloutResult};
 use crate::split::Split;
+
+/// Calibrate on in-distribution rollouts, test under shifts, report detection metrics: a
+/// simulated pusher driven by a trained diffusion policy, every query checked by a private
+/// `sentineld` (docs/sim.md).
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Fewer episodes (M = 20 calibration, 10 test per split): a few minutes on 2 cores.
+    #[arg(long)]
+    pub quick: bool,
+    /// Write the JSON summary to FILE too.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Output folder: episodes, calibration.toml, plots, frame strips, demo.json.
+    #[arg(long, value_name = "DIR", default_value = DEFAULT_OUT)]
+    pub out: PathBuf,
+    /// Policy weights (safetensors) [default: $SENTINEL_SIM_WEIGHTS, else the committed
+    /// sim/weights/pusher-policy.safetensors under the current folder or the repository this
+    /// executable was built in (its ../../)].
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Successful calibration episodes M (overrides --quick's).
+    #[arg(long, value_name = "M")]
+    pub calibration: Option<usize>,
+    /// Test episodes per split (overrides --quick's).
+    #[arg(long, value_name = "N")]
+    pub test: Option<usize>,
+    /// Samples per query B.
+    #[arg(long, value_name = "B", default_value_t = 64)]
+    pub batch: usize,
+    /// Conformal false-alarm level delta; M must be at least the smallest M at which delta
+    /// gives finite thresholds (19 at 0.05).
+    #[arg(long, value_name = "DELTA", default_value_t = 0.05)]
+    pub delta: f64,
+    /// The daemon's VLM monitor configuration (docs/vlm.md): adds the vlm and combined
+    /// sentinel rows.
+    #[arg(long, value_name = "FILE")]
+    pub vlm: Option<PathBuf>,
+}
+
+impl DemoArgs {
+    /// What these options run: `--quick`'s or the full sizes, overridden by `--calibration`
+    /// and `--test`; the weights resolved ([`crate::weights::default_weights`]) when not given.
+    pub fn config(&self) -> Result<DemoConfig> {
+        let weights = match &self.weights {
+            Some(w) => w.clone(),
+            None => crate::weights::default_weights(true)?,
+        };
+        if self.batch < 2 {
+            bail!("--batch {}: STAC needs at least 2 samples per query", self.batch);
+        }
+        if !(self.delta > 0.0 && self.delta < 1.0) {
+            bail!("--delta {}: must be in (0, 1)", self.delta);
+        }
+        let mut cfg = DemoConfig::new(self.quick, weights, self.out.clone(), self.json.clone());
+        cfg.calibration = self.calibration.unwrap_or(cfg.calibration);
+        cfg.test = self.test.unwrap_or(cfg.test);
+        cfg.batch = self.batch;
+        cfg.delta = self.delta;
+        cfg.vlm = self.vlm.clone();
+        Ok(cfg)
+    }
+}
+
+/// Runs the demo these options say and prints its report (the entry point of `sentinel demo`
+/// and `sentinel-sim demo`).
+pub fn run(args: &DemoArgs) -> Result<DemoOutcome> {
+    run_config(&args.config()?)
+}
 
 /// What the demo runs.
 #[derive(Debug, Clone)]
@@ -66,8 +139,8 @@ pub struct DemoOutcome {
     pub calibration: CalibrationFile,
 }
 
-/// Runs the demo and prints its report.
-pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
+/// Runs the demo `cfg` says and prints its report.
+pub fn run_config(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let t0 = Instant::now();
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     let episodes_dir = cfg.out.join("episodes");
@@ -108,25 +181,26 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let mut cal_dirs = Vec::new();
     let mut cal_runs = 0;
     let mut seed = CALIBRATION_SEED;
+    let mut progress = Progress::new("calibration", Goal::Successes(cfg.calibration as u64));
     while cal_dirs.len() < cfg.calibration {
         if cal_runs >= 3 * cfg.calibration {
-            println!(
+            progress.println(&format!(
                 "WARNING: only {} of {cal_runs} calibration rollouts succeeded; calibrating on those",
                 cal_dirs.len()
-            );
+            ));
             break;
         }
         let r = rollout.run(&monitor, &mut env, &mut renderer, &mut policy, Split::InDistribution, seed)?;
-        eprint!("\r  calibration rollout {:>3}: {} successes", cal_runs + 1, cal_dirs.len() + usize::from(r.success));
         let rec = daemon.recording_of(r.episode_id, Duration::from_secs(20))?;
         let dir = evaluation::move_recording(&rec, &episodes_dir.join("calibration"))?;
         if r.success {
             cal_dirs.push(("calibration".to_string(), dir));
         }
+        progress.rollout(r.success);
         cal_runs += 1;
         seed += 1;
     }
-    eprintln!();
+    progress.finish();
     println!("  {} of {cal_runs} succeeded ({:.0}s)", cal_dirs.len(), t0.elapsed().as_secs_f64());
     let stac = evaluation::task_stac();
     // A calibration file holds finite thresholds only: too few successes for delta is an error
@@ -145,6 +219,11 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     calibration.save(&daemon.calibration_dir().join(format!("{TASK}.toml")))?;
     let cal_path = cfg.out.join("calibration.toml");
     calibration.save(&cal_path)?;
+    // The band threshold from the same episodes, compared offline (the daemon uses the constant).
+    let band = evaluation::calibrate_band(&cal_scored, cfg.delta, &stac)?;
+    if let Some(b) = &band {
+        b.save(&cfg.out.join("calibration-band.toml"))?;
+    }
     daemon.reload();
     println!(
         "calibrated (conformal, delta = {}, M = {}): wrote {}",
@@ -161,6 +240,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     for split in Split::ALL {
         env = PusherEnv::new(split.params())?;
         let mut results = Vec::with_capacity(cfg.test);
+        let mut progress = Progress::new(split.name(), Goal::Rollouts(cfg.test as u64));
         for i in 0..cfg.test {
             let r = rollout.run(&monitor, &mut env, &mut renderer, &mut policy, split, TEST_SEED + i as u64)?;
             if r.uncalibrated {
@@ -168,10 +248,14 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
             }
             let rec = daemon.recording_of(r.episode_id, Duration::from_secs(20))?;
             let dir = evaluation::move_recording(&rec, &episodes_dir.join(split.name()))?;
-            strips.offer(&cfg.out, &r, &rollout.frames)?;
+            if let Some(note) = strips.offer(&cfg.out, &r, &rollout.frames)? {
+                progress.println(&note);
+            }
             test_dirs.push((split.name().to_string(), dir));
+            progress.rollout(r.success);
             results.push(r);
         }
+        progress.finish();
         let ok = results.iter().filter(|r| r.success).count();
         println!("  {:<16} {ok:>3}/{} successful ({:.0}s)", split.name(), results.len(), t0.elapsed().as_secs_f64());
         rollouts.insert(split, results);
@@ -182,7 +266,8 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoOutcome> {
     // 3. Evaluation with the core library, as `sentinel evaluate` does.
     let scored = evaluation::score(&test_dirs, &stac)?;
     let agreement = live_offline_agreement(&rollouts, &scored, &calibration);
-    let json = summary(&rollouts, &scored, &calibration, agreement);
+    let mut json = summary(&rollouts, &scored, &calibration, agreement);
+    json["band"] = band_json(&scored, band.as_ref());
     report::print(&json, &scored, &calibration);
     report::plots(&cfg.out.join("plots"), &scored, &calibration)?;
     strips.note_missing();
@@ -243,8 +328,7 @@ fn live_offline_agreement(
     let mut agree = 0;
     let mut worst: f64 = 0.0;
     for (r, s) in live.iter().zip(scored) {
-        let offline_q =
-            s.scores.first_alarm(&det, |v| cal.quantile.alarm(v, cal.threshold("stac_mmd").unwrap_or(f64::INFINITY)));
+        let offline_q = s.scores.scores.get(&det).and_then(|scores| cal.first_alarm("stac_mmd", scores));
         if offline_q == r.first_stac_alarm {
             agree += 1;
         }
@@ -256,7 +340,35 @@ fn live_offline_agreement(
 
 fn metrics_json(m: &DetectionMetrics) -> Value {
     json!({"tpr": m.tpr, "tnr": m.tnr, "accuracy": m.accuracy, "balanced_accuracy": m.balanced_accuracy,
-           "detection_time_s": m.detection_time_s, "tp": m.tp, "fp": m.fp, "tn": m.tn, "fn": m.fn_})
+           "detection_time_s": m.detection_time_s, "detection_time_median_s": m.detection_time_median_s,
+           "detection_time_p90_s": m.detection_time_p90_s, "tp": m.tp, "fp": m.fp, "tn": m.tn, "fn": m.fn_})
+}
+
+/// A detector's metrics under `cal` with the AUROC of its terminal score (threshold-free).
+fn detector_json<'a>(
+    episodes: impl IntoIterator<Item = &'a ScoredEpisode> + Clone,
+    det: &sentinel_core::score::Detector,
+    cal: &CalibrationFile,
+) -> Value {
+    let mut v = metrics_json(&evaluation::metrics(episodes.clone(), det, cal));
+    v["auroc"] = json!(evaluation::auroc(episodes, det));
+    v
+}
+
+/// The STAC detectors under the band threshold fitted on the same calibration episodes
+/// (offline, beside the constant threshold the daemon used): per split and combined.
+fn band_json(scored: &[ScoredEpisode], band: Option<&CalibrationFile>) -> Value {
+    let Some(band) = band else { return Value::Null };
+    let stac = || evaluation::detectors().into_iter().filter(|d| d.is_stac());
+    let mut out = Map::new();
+    out.insert("combined".into(), stac().map(|d| (d.to_string(), detector_json(scored, &d, band))).collect());
+    for split in Split::ALL {
+        let eps: Vec<&ScoredEpisode> = scored.iter().filter(|e| e.split == split.name()).collect();
+        let m: Map<String, Value> =
+            stac().map(|d| (d.to_string(), detector_json(eps.iter().copied(), &d, band))).collect();
+        out.insert(split.name().into(), Value::Object(m));
+    }
+    Value::Object(out)
 }
 
 fn summary(
@@ -276,7 +388,7 @@ fn summary(
     let mut detectors = Map::new();
     let mut per_split = Map::new();
     for det in evaluation::detectors() {
-        detectors.insert(det.to_string(), metrics_json(&evaluation::metrics(scored, &det, cal)));
+        detectors.insert(det.to_string(), detector_json(scored, &det, cal));
     }
     if let Some((vlm, sentinel)) = evaluation::vlm_metrics(scored, cal) {
         detectors.insert("vlm".into(), metrics_json(&vlm));
@@ -286,7 +398,7 @@ fn summary(
         let mut m = Map::new();
         let eps = || scored.iter().filter(|e| e.split == split.name());
         for det in evaluation::detectors() {
-            m.insert(det.to_string(), metrics_json(&evaluation::metrics(eps(), &det, cal)));
+            m.insert(det.to_string(), detector_json(eps(), &det, cal));
         }
         if let Some((vlm, sentinel)) = evaluation::vlm_metrics(eps(), cal) {
             m.insert("vlm".into(), metrics_json(&vlm));
@@ -317,7 +429,76 @@ fn vlm_summary(scored: &[ScoredEpisode]) -> Value {
     json!({"episodes": watched.len(), "queries": watched.iter().map(|r| r.queries.len()).sum::<usize>()})
 }
 
-/// Where the demo writes by default.
+/// Where the demo writes by default (`--out`).
+pub const DEFAULT_OUT: &str = "sentinel-demo-out";
+
+/// Where the demo writes by default, as a path.
 pub fn default_out() -> PathBuf {
-    Path::new("sentinel-demo-out").to_path_buf()
+    Path::new(DEFAULT_OUT).to_path_buf()
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{Args, FromArgMatches};
+
+    use super::*;
+
+    fn command() -> clap::Command {
+        DemoArgs::augment_args(clap::Command::new("demo"))
+    }
+
+    fn parse(args: &[&str]) -> Result<DemoArgs, clap::Error> {
+        let m = command().try_get_matches_from(std::iter::once("demo").chain(args.iter().copied()))?;
+        DemoArgs::from_arg_matches(&m)
+    }
+
+    #[test]
+    fn the_help_shows_every_option_and_no_build_machine_path() {
+        let help = command().render_long_help().to_string();
+        for opt in [
+            "--quick",
+            "--json <FILE>",
+            "--out <DIR>",
+            "--weights <FILE>",
+            "--calibration <M>",
+            "--test <N>",
+            "--batch <B>",
+            "--delta <DELTA>",
+            "--vlm <FILE>",
+            "[default: sentinel-demo-out]",
+            "SENTINEL_SIM_WEIGHTS",
+        ] {
+            assert!(help.contains(opt), "help lacks {opt}:\n{help}");
+        }
+        assert!(!help.contains(env!("CARGO_MANIFEST_DIR")), "no path of the build machine:\n{help}");
+        assert!(!help.contains("[REST]"), "{help}");
+    }
+
+    #[test]
+    fn options_give_the_run_sizes() {
+        let w = ["--weights", "w.safetensors"];
+        let quick = parse(&[&w[..], &["--quick"]].concat()).unwrap().config().unwrap();
+        assert_eq!((quick.calibration, quick.test, quick.batch, quick.delta), (20, 10, 64, 0.05));
+        assert_eq!(quick.out, Path::new(DEFAULT_OUT));
+        let full = parse(&w).unwrap().config().unwrap();
+        assert_eq!((full.calibration, full.test), (50, 50));
+        let small =
+            parse(&[&w[..], &["--calibration", "2", "--delta", "0.5", "--test", "1", "--batch", "16"]].concat())
+                .unwrap()
+                .config()
+                .unwrap();
+        assert_eq!((small.calibration, small.test, small.batch, small.delta), (2, 1, 16, 0.5));
+        assert_eq!(small.weights, Path::new("w.safetensors"));
+    }
+
+    #[test]
+    fn bad_options_are_refused_with_their_name() {
+        let w = ["--weights", "w.safetensors"];
+        let err = parse(&[&w[..], &["--batch", "1"]].concat()).unwrap().config().unwrap_err().to_string();
+        assert!(err.contains("--batch 1"), "{err}");
+        let err = parse(&[&w[..], &["--delta", "1.5"]].concat()).unwrap().config().unwrap_err().to_string();
+        assert!(err.contains("--delta 1.5"), "{err}");
+        assert!(parse(&["--batch", "many"]).is_err());
+        assert!(parse(&["--rest"]).is_err());
+    }
 }

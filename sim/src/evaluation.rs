@@ -5,7 +5,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule};
+use sentinel_core::calibration::{
+    CALIBRATION_FORMAT, CalibrationError, CalibrationFile, QuantileRule, ThresholdBand, ThresholdKind,
+};
 use sentinel_core::episode::Episode;
 use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
 use sentinel_core::score::{Detector, EpisodeScorer, EpisodeScores, ScoreOptions};
@@ -82,13 +84,46 @@ pub fn calibrate(episodes: &[ScoredEpisode], delta: f64, stac: &TaskStac) -> Res
         seed: None,
         stac: stac.clone(),
         thresholds,
+        threshold: Default::default(),
+        bands: Default::default(),
     })
+}
+
+/// Band thresholds (`sentinel calibrate --threshold band`, docs/offline-tools.md) from the same
+/// successful calibration episodes as [`calibrate`]; `None` when they are too few for a band
+/// (its conformal rank is taken among half of them).
+pub fn calibrate_band(episodes: &[ScoredEpisode], delta: f64, stac: &TaskStac) -> Result<Option<CalibrationFile>> {
+    let ok: Vec<&ScoredEpisode> = episodes.iter().filter(|e| e.success).collect();
+    let mut cal = calibrate(episodes, delta, stac)?;
+    let mut bands = BTreeMap::new();
+    for (name, threshold) in cal.thresholds.iter_mut() {
+        let det: Detector = name.parse()?;
+        let trajectories: Vec<&[f64]> =
+            ok.iter().map(|e| e.scores.scores.get(&det).map_or(&[][..], Vec::as_slice)).collect();
+        let band = match ThresholdBand::fit(&trajectories, delta) {
+            Ok(band) => band,
+            Err(CalibrationError::TooFewForBand { .. } | CalibrationError::NoEpisodes) => return Ok(None),
+            Err(e) => return Err(e.into()),
+        };
+        *threshold = (0..band.mean.len()).map(|q| band.at(q)).fold(0.0, f64::max);
+        bands.insert(name.clone(), band);
+    }
+    cal.threshold = ThresholdKind::Band;
+    cal.bands = bands;
+    Ok(Some(cal))
+}
+
+/// The AUROC of `det`'s terminal cumulative score over `episodes` (failure positive; `None`
+/// without both outcomes).
+pub fn auroc<'a>(episodes: impl IntoIterator<Item = &'a ScoredEpisode>, det: &Detector) -> Option<f64> {
+    sentinel_core::metrics::auroc(
+        episodes.into_iter().filter_map(|e| Some((e.success, e.scores.terminal(det)?))).collect::<Vec<_>>(),
+    )
 }
 
 /// The first alarm time (s) of `det` in `e`, if any.
 pub fn first_alarm_s(e: &ScoredEpisode, det: &Detector, cal: &CalibrationFile) -> Option<f64> {
-    let t = cal.threshold(&det.to_string())?;
-    e.scores.first_alarm(det, |v| cal.quantile.alarm(v, t)).map(|q| q as f64 * e.query_s)
+    cal.first_alarm(&det.to_string(), e.scores.scores.get(det)?).map(|q| q as f64 * e.query_s)
 }
 
 /// Metrics of `det` over the episodes `filter` keeps.

@@ -6,6 +6,10 @@
 //! - `sentinel-sim expert`: the scripted expert's success rate per split;
 //! - `sentinel-sim daemon --config FILE`: runs sentineld's code (used when no `sentineld`
 //!   binary is found).
+//!
+//! The demo's options and entry point live in the library (`sentinel_sim::demo::DemoArgs`,
+//! `sentinel_sim::demo::run`), so the `sentinel` tool embeds `sentinel demo` with the same
+//! options and `--help`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -18,6 +22,7 @@ use sentinel_sim::expert::Side;
 use sentinel_sim::policy::{CHUNK_LEN, DiffusionPolicy};
 use sentinel_sim::rollout::unwatched_rollout;
 use sentinel_sim::split::Split;
+use sentinel_sim::weights::default_weights;
 use sentinel_sim::{demo, train};
 
 /// Sentinel's MuJoCo domain: a planar pusher, a diffusion policy and the end-to-end demo.
@@ -31,39 +36,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Calibrate on in-distribution rollouts, test under shifts, report detection metrics.
-    Demo {
-        /// Fewer episodes (M = 20 calibration, 10 test per split): a few minutes on 2 cores.
-        #[arg(long)]
-        quick: bool,
-        /// Write the JSON summary to FILE too.
-        #[arg(long, value_name = "FILE")]
-        json: Option<PathBuf>,
-        /// Output folder: episodes, calibration.toml, plots, frame strips, demo.json.
-        #[arg(long, value_name = "DIR", default_value = "sentinel-demo-out")]
-        out: PathBuf,
-        /// Policy weights (safetensors) [default: $SENTINEL_SIM_WEIGHTS, else the committed
-        /// sim/weights/pusher-policy.safetensors under the current folder or the repository
-        /// this executable was built in (its ../../)].
-        #[arg(long, value_name = "FILE")]
-        weights: Option<PathBuf>,
-        /// Successful calibration episodes M (overrides --quick's).
-        #[arg(long)]
-        calibration: Option<usize>,
-        /// Test episodes per split (overrides --quick's).
-        #[arg(long)]
-        test: Option<usize>,
-        /// Samples per query B.
-        #[arg(long, default_value_t = 64)]
-        batch: usize,
-        /// Conformal false-alarm level delta; M must be at least the smallest M at which
-        /// delta gives finite thresholds (19 at 0.05).
-        #[arg(long, default_value_t = 0.05)]
-        delta: f64,
-        /// The daemon's VLM monitor configuration (docs/vlm.md): adds the vlm and combined
-        /// sentinel rows.
-        #[arg(long, value_name = "FILE")]
-        vlm: Option<PathBuf>,
-    },
+    Demo(demo::DemoArgs),
     /// Train the diffusion policy on expert demonstrations (deterministic for a seed).
     Train {
         /// Seed of the demonstrations, the initial weights and every draw.
@@ -126,51 +99,6 @@ enum Command {
     },
 }
 
-/// The environment variable naming the policy weights file, checked first.
-const WEIGHTS_ENV: &str = "SENTINEL_SIM_WEIGHTS";
-
-/// The committed weights, relative to a repository root.
-const WEIGHTS_IN_REPO: &str = "sim/weights/pusher-policy.safetensors";
-
-/// The default `--weights`, resolved at run time: `$SENTINEL_SIM_WEIGHTS` when set, else
-/// [`WEIGHTS_IN_REPO`] under the current folder, else under this executable's `../../` (a
-/// cargo `target/<profile>/` inside the repository). With `existing`, the file must be there
-/// (to read it); without, its folder (to write it). The error names every place looked at.
-fn default_weights(existing: bool) -> Result<PathBuf> {
-    if let Some(path) = std::env::var_os(WEIGHTS_ENV) {
-        let path = PathBuf::from(path);
-        if existing && !path.is_file() {
-            anyhow::bail!("${WEIGHTS_ENV} = {}: no such file", path.display());
-        }
-        return Ok(path);
-    }
-    let mut candidates = Vec::new();
-    if let Ok(dir) = std::env::current_dir() {
-        candidates.push(dir.join(WEIGHTS_IN_REPO));
-    }
-    if let Some(root) = std::env::current_exe()
-        .ok()
-        .and_then(|exe| exe.canonicalize().ok())
-        .and_then(|exe| exe.parent()?.parent()?.parent().map(PathBuf::from))
-    {
-        candidates.push(root.join(WEIGHTS_IN_REPO));
-    }
-    let found = candidates.iter().find(|p| if existing { p.is_file() } else { p.parent().is_some_and(|d| d.is_dir()) });
-    match found {
-        Some(path) => Ok(path.clone()),
-        None => {
-            let looked: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-            anyhow::bail!(
-                "no policy weights {}: ${WEIGHTS_ENV} is unset and {} {}; pass --weights FILE or set \
-                 ${WEIGHTS_ENV} (`sentinel-sim train` writes them)",
-                if existing { "found" } else { "folder found to write into" },
-                looked.join(" and "),
-                if existing { "do not exist" } else { "have no existing folder" }
-            )
-        }
-    }
-}
-
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
@@ -183,18 +111,8 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Demo { quick, json, out, weights, calibration, test, batch, delta, vlm } => {
-            let weights = match weights {
-                Some(w) => w,
-                None => default_weights(true)?,
-            };
-            let mut cfg = demo::DemoConfig::new(quick, weights, out, json);
-            cfg.calibration = calibration.unwrap_or(cfg.calibration);
-            cfg.test = test.unwrap_or(cfg.test);
-            cfg.batch = batch;
-            cfg.delta = delta;
-            cfg.vlm = vlm;
-            demo::run(&cfg)?;
+        Command::Demo(args) => {
+            demo::run(&args)?;
         }
         Command::Train { seed, demos, demo_noise, steps, batch, lr, weights, report } => {
             let weights = match weights {
@@ -262,16 +180,7 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Daemon { config } => {
-            let cfg = sentineld::config::DaemonConfig::load(&config)
-                .with_context(|| format!("loading {}", config.display()))?;
-            let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-                .or_else(|_| tracing_subscriber::EnvFilter::try_new(&cfg.log.filter))
-                .context("log filter")?;
-            tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
-            let signals = sentineld::server::SignalFlags::install().context("installing signal handlers")?;
-            sentineld::server::run(cfg, signals).context("sentineld")?;
-        }
+        Command::Daemon { config } => sentinel_sim::daemon::serve(&config)?,
     }
     Ok(())
 }

@@ -1,42 +1,71 @@
-//! The demo's outputs: the printed table, score-curve plots, frame strips.
+//! The demo's outputs: the printed tables, score-curve plots with a legend, and frame strips
+//! captioned with each frame's time and the alarm query marked.
 
 use std::path::Path;
 
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use sentinel_core::calibration::CalibrationFile;
 use serde_json::Value;
 
 use crate::env::FRAME_BYTES;
 use crate::evaluation::{self, ScoredEpisode};
-use crate::model::FRAME_SIZE;
+use crate::model::{FRAME_SIZE, SUBSTEPS, TIMESTEP};
+use crate::policy::EXEC_HORIZON;
 use crate::rollout::RolloutResult;
 use crate::split::Split;
+use sentinel_core::table::{self, Align, Table};
 
-fn fmt(v: &Value) -> String {
-    v.as_f64().map_or("-".into(), |x| format!("{x:.3}"))
+/// Seconds between two recorded frames: one control step (10 Hz).
+pub const FRAME_STEP_S: f64 = TIMESTEP * SUBSTEPS as f64;
+
+fn rate(v: &Value) -> String {
+    table::fixed(v.as_f64(), 3)
 }
 
-/// Prints success rates and, per split and combined, every detector's metrics.
-pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
-    println!("\npolicy success rate per split");
+fn count(v: &Value) -> String {
+    v.as_u64().map_or("-".into(), |n| n.to_string())
+}
+
+/// The policy's success rate per split, as a table.
+pub fn success_table(json: &Value) -> Table {
+    let mut t = Table::new([
+        ("split", Align::Left),
+        ("episodes", Align::Right),
+        ("successes", Align::Right),
+        ("success rate", Align::Right),
+    ]);
     for split in Split::ALL {
         let s = &json["splits"][split.name()];
-        println!(
-            "  {:<16} {:>5.1}% of {} episodes",
-            split.name(),
-            100.0 * s["success_rate"].as_f64().unwrap_or(0.0),
-            s["episodes"]
-        );
+        let episodes = s["episodes"].as_u64().unwrap_or(0);
+        let r = s["success_rate"].as_f64().unwrap_or(0.0);
+        let successes = (r * episodes as f64).round() as u64;
+        t.row([split.name().to_string(), episodes.to_string(), successes.to_string(), format!("{:.1}%", 100.0 * r)])
+            .expect("4 cells");
     }
-    println!(
-        "\ndetectors (calibrated on {} successful in-distribution episodes, conformal, delta = {}; failure = positive)",
-        cal.episodes, cal.delta
-    );
-    println!(
-        "{:<16} {:<16} {:>10} {:>4} {:>4} {:>4} {:>4} {:>6} {:>6} {:>6} {:>7} {:>10}",
-        "split", "detector", "threshold", "TP", "FP", "TN", "FN", "TPR", "TNR", "acc", "bal_acc", "det_time_s"
-    );
+    t
+}
+
+/// Every detector's metrics per split and combined (a rule between groups); the task's
+/// alarm, `stac_mmd`, marked `*`.
+pub fn detector_table(json: &Value, cal: &CalibrationFile) -> Table {
+    let mut t = Table::new([
+        ("split", Align::Left),
+        ("detector", Align::Left),
+        ("threshold", Align::Right),
+        ("TP", Align::Right),
+        ("FP", Align::Right),
+        ("TN", Align::Right),
+        ("FN", Align::Right),
+        ("TPR", Align::Right),
+        ("TNR", Align::Right),
+        ("acc", Align::Right),
+        ("bal_acc", Align::Right),
+        ("det_time_s", Align::Right),
+        ("det_med_s", Align::Right),
+        ("AUROC", Align::Right),
+    ]);
     let mut groups: Vec<(String, &Value)> =
         Split::ALL.iter().map(|s| (s.name().to_string(), &json["per_split"][s.name()])).collect();
     groups.push(("combined".into(), &json["detectors"]));
@@ -47,26 +76,84 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
             .chain(["vlm", "sentinel"].into_iter().filter(|d| dets.get(d).is_some()).map(String::from));
         for d in rows {
             let m = &dets[&d];
-            let thr = cal.threshold(&d).map_or("-".into(), |t| format!("{t:.4}"));
             let mark = if d == "stac_mmd" { " *" } else { "" };
-            println!(
-                "{:<16} {:<16} {:>10} {:>4} {:>4} {:>4} {:>4} {:>6} {:>6} {:>6} {:>7} {:>10}",
-                name,
+            t.row([
+                name.clone(),
                 format!("{d}{mark}"),
-                thr,
-                m["tp"],
-                m["fp"],
-                m["tn"],
-                m["fn"],
-                fmt(&m["tpr"]),
-                fmt(&m["tnr"]),
-                fmt(&m["accuracy"]),
-                fmt(&m["balanced_accuracy"]),
-                fmt(&m["detection_time_s"])
-            );
+                table::number(cal.threshold(&d)),
+                count(&m["tp"]),
+                count(&m["fp"]),
+                count(&m["tn"]),
+                count(&m["fn"]),
+                rate(&m["tpr"]),
+                rate(&m["tnr"]),
+                rate(&m["accuracy"]),
+                rate(&m["balanced_accuracy"]),
+                table::fixed(m["detection_time_s"].as_f64(), 1),
+                table::fixed(m["detection_time_median_s"].as_f64(), 1),
+                table::fixed(m["auroc"].as_f64(), 3),
+            ])
+            .expect("14 cells");
         }
+        t.rule();
     }
-    println!("* the task's alarm; episodes scored: {}", scored.len());
+    t
+}
+
+/// The STAC detectors under the constant threshold (the daemon's) and the band fitted on the
+/// same calibration episodes, per split and combined: `None` without a band.
+pub fn band_table(json: &Value) -> Option<Table> {
+    let band = json.get("band").filter(|b| b.is_object())?;
+    let mut t = Table::new([
+        ("split", Align::Left),
+        ("detector", Align::Left),
+        ("TPR const", Align::Right),
+        ("TPR band", Align::Right),
+        ("FPR const", Align::Right),
+        ("FPR band", Align::Right),
+        ("det_med const", Align::Right),
+        ("det_med band", Align::Right),
+    ]);
+    let fpr = |m: &Value| m["tnr"].as_f64().map(|t| 1.0 - t);
+    let mut groups: Vec<(String, &Value, &Value)> =
+        Split::ALL.iter().map(|s| (s.name().to_string(), &json["per_split"][s.name()], &band[s.name()])).collect();
+    groups.push(("combined".into(), &json["detectors"], &band["combined"]));
+    for (name, constant, banded) in groups {
+        for d in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse"] {
+            let (c, b) = (&constant[d], &banded[d]);
+            t.row([
+                name.clone(),
+                d.to_string(),
+                rate(&c["tpr"]),
+                rate(&b["tpr"]),
+                table::fixed(fpr(c), 3),
+                table::fixed(fpr(b), 3),
+                table::fixed(c["detection_time_median_s"].as_f64(), 1),
+                table::fixed(b["detection_time_median_s"].as_f64(), 1),
+            ])
+            .expect("8 cells");
+        }
+        t.rule();
+    }
+    Some(t)
+}
+
+/// Prints success rates and, per split and combined, every detector's metrics.
+pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
+    println!("\npolicy success rate per split\n{}", success_table(json));
+    println!(
+        "detectors (calibrated on {} successful in-distribution episodes, conformal, delta = {}; failure = positive)\n{}",
+        cal.episodes,
+        cal.delta,
+        detector_table(json, cal)
+    );
+    println!("* the task's alarm; episodes scored: {}; \"-\": undefined (no positives or no negatives)", scored.len());
+    if let Some(t) = band_table(json) {
+        println!(
+            "\nconstant vs band threshold (the band fitted on the same calibration episodes, offline; \
+             FPR = false alarms on successful episodes)\n{t}"
+        );
+    }
     let a = &json["live_vs_offline"];
     println!(
         "live daemon alarms vs offline re-score: {} of {} episodes agree (largest terminal MMD difference {:.2e})",
@@ -76,29 +163,65 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
     );
 }
 
-/// One PNG per detector: cumulative scores over time of successful (blue) and failed (red)
-/// test episodes, with the threshold.
+/// The colour of a group of curves: successes in blue shades, failures in warm ones, one per
+/// split.
+fn curve_colour(split: &str, success: bool) -> RGBColor {
+    match (split, success) {
+        ("in_distribution", true) => RGBColor(31, 119, 180),
+        ("in_distribution", false) => RGBColor(255, 127, 14),
+        ("large_object", true) => RGBColor(23, 190, 207),
+        ("large_object", false) => RGBColor(214, 39, 40),
+        ("stuck_object", true) => RGBColor(44, 160, 44),
+        ("stuck_object", false) => RGBColor(148, 103, 189),
+        (_, true) => RGBColor(127, 127, 127),
+        (_, false) => RGBColor(140, 86, 75),
+    }
+}
+
+/// The legend entries of a plot: one per (split, outcome) group that has curves, successes
+/// first, in split order, with its episode count: `(split, success, label)`.
+pub fn legend_groups(scored: &[ScoredEpisode]) -> Vec<(String, bool, String)> {
+    let mut splits: Vec<&str> = Split::ALL.iter().map(|s| s.name()).collect();
+    for e in scored {
+        if !splits.contains(&e.split.as_str()) {
+            splits.push(&e.split);
+        }
+    }
+    let mut out = Vec::new();
+    for success in [true, false] {
+        for split in &splits {
+            let n = scored.iter().filter(|e| e.split == *split && e.success == success).count();
+            if n > 0 {
+                let outcome = if success { "successes" } else { "failures" };
+                out.push((split.to_string(), success, format!("{split} {outcome} ({n})")));
+            }
+        }
+    }
+    out
+}
+
+/// One PNG per detector: cumulative scores over time of the test episodes, coloured by split
+/// and outcome, with the threshold, and a legend naming each group.
 pub fn plots(dir: &Path, scored: &[ScoredEpisode], cal: &CalibrationFile) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let e = plot_error;
     for det in evaluation::detectors() {
         let path = dir.join(format!("{det}.png"));
-        let e = plot_error;
         let root = BitMapBackend::new(&path, (900, 560)).into_drawing_area();
         root.fill(&WHITE).map_err(e)?;
-        let curves: Vec<(bool, Vec<(f64, f64)>)> = scored
-            .iter()
-            .filter_map(|s| {
-                let v = s.scores.scores.get(&det)?;
-                Some((s.success, v.iter().enumerate().map(|(q, &x)| (q as f64 * s.query_s, x)).collect()))
-            })
-            .collect();
+        let curve = |s: &ScoredEpisode| -> Option<Vec<(f64, f64)>> {
+            let v = s.scores.scores.get(&det)?;
+            Some(v.iter().enumerate().map(|(q, &x)| (q as f64 * s.query_s, x)).collect())
+        };
+        let curves: Vec<(&ScoredEpisode, Vec<(f64, f64)>)> =
+            scored.iter().filter_map(|s| Some((s, curve(s)?))).collect();
         let thr = cal.threshold(&det.to_string()).unwrap_or(f64::INFINITY);
         let t_max = curves.iter().flat_map(|c| c.1.iter().map(|p| p.0)).fold(1e-9, f64::max);
         let y_data = curves.iter().flat_map(|c| c.1.iter().map(|p| p.1)).fold(0.0, f64::max);
         let y_max = if thr.is_finite() { y_data.max(thr) } else { y_data } * 1.08 + 1e-12;
         let m = evaluation::metrics(scored, &det, cal);
         let caption = format!(
-            "{det}: TPR {} TNR {} (delta {})",
+            "{det}: TPR {} TNR {} (conformal, delta {})",
             m.tpr.map_or("-".into(), |v| format!("{v:.2}")),
             m.tnr.map_or("-".into(), |v| format!("{v:.2}")),
             cal.delta
@@ -110,16 +233,48 @@ pub fn plots(dir: &Path, scored: &[ScoredEpisode], cal: &CalibrationFile) -> Res
             .y_label_area_size(70)
             .build_cartesian_2d(0.0..t_max, 0.0..y_max)
             .map_err(e)?;
-        chart.configure_mesh().x_desc("time (s)").y_desc("cumulative score").draw().map_err(e)?;
-        for want in [true, false] {
-            for (ok, pts) in curves.iter().filter(|c| c.0 == want) {
-                let color = if *ok { RGBColor(31, 119, 180) } else { RGBColor(214, 39, 40) };
-                chart.draw_series(LineSeries::new(pts.iter().copied(), color.mix(0.55).stroke_width(1))).map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc("time (s)")
+            .y_desc("cumulative score")
+            .light_line_style(WHITE.mix(0.0))
+            .draw()
+            .map_err(e)?;
+        // Successes first, so failures are drawn on top; each group labelled once.
+        for (split, success, label) in legend_groups(scored) {
+            let colour = curve_colour(&split, success);
+            let mut labelled = false;
+            for (_, pts) in curves.iter().filter(|(s, _)| s.split == split && s.success == success) {
+                let series = chart
+                    .draw_series(LineSeries::new(pts.iter().copied(), colour.mix(0.6).stroke_width(1)))
+                    .map_err(e)?;
+                if !labelled {
+                    labelled = true;
+                    series
+                        .label(label.clone())
+                        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(3)));
+                }
             }
         }
         if thr.is_finite() {
-            chart.draw_series(LineSeries::new([(0.0, thr), (t_max, thr)], BLACK.stroke_width(2))).map_err(e)?;
+            let dashes = (0..60).map(|i| {
+                let (a, b) = (t_max * i as f64 / 60.0, t_max * (i as f64 + 0.5) / 60.0);
+                PathElement::new([(a, thr), (b, thr)], BLACK.stroke_width(2))
+            });
+            chart
+                .draw_series(dashes)
+                .map_err(e)?
+                .label(format!("threshold {}", table::number(Some(thr))))
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
         }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 15))
+            .draw()
+            .map_err(e)?;
         root.present().map_err(e)?;
     }
     Ok(())
@@ -138,34 +293,39 @@ pub struct StripPicker {
 }
 
 /// Frames per strip.
-const STRIP_FRAMES: usize = 8;
+pub const STRIP_FRAMES: usize = 8;
 
 impl StripPicker {
-    /// Writes `frames-success.png` / `frames-caught-failure.png` from `r`'s frames if still wanted.
-    pub fn offer(&mut self, out: &Path, r: &RolloutResult, frames: &[u8]) -> Result<()> {
+    /// Writes `frames-success.png` / `frames-caught-failure.png` from `r`'s frames if still
+    /// wanted; returns the line that says so.
+    pub fn offer(&mut self, out: &Path, r: &RolloutResult, frames: &[u8]) -> Result<Option<String>> {
         let (want, name) = if r.success && r.split == Split::InDistribution && !self.success {
             (&mut self.success, "frames-success.png")
         } else if !r.success && r.first_alarm.is_some() && r.split != Split::InDistribution && !self.failure {
             (&mut self.failure, "frames-caught-failure.png")
         } else {
-            return Ok(());
+            return Ok(None);
         };
         let n = frames.len() / FRAME_BYTES;
         if n == 0 {
-            return Ok(());
+            return Ok(None);
         }
         let path = out.join(name);
-        write_strip(&path, frames, n)?;
-        *want = true;
-        println!(
-            "  frame strip: {} ({}, seed {}, {}{})",
-            path.display(),
+        let alarm = r.first_alarm.map(|q| (q, alarm_frame(q)));
+        let title = format!(
+            "{}, seed {}: {}{}",
             r.split.name(),
             r.seed,
             if r.success { "success" } else { "failure" },
-            r.first_alarm.map_or(String::new(), |q| format!(", alarm at query {q}"))
+            alarm.map_or("; no alarm".into(), |(q, f)| format!(
+                "; alarm at query {q} (t = {:.1} s, red frame)",
+                f as f64 * FRAME_STEP_S
+            ))
         );
-        Ok(())
+        let cells = strip_cells(n, STRIP_FRAMES, FRAME_STEP_S, alarm.map(|a| a.1));
+        write_strip(&path, frames, &cells, &title)?;
+        *want = true;
+        Ok(Some(format!("  frame strip: {} ({title})", path.display())))
     }
 
     /// Says which strip could not be made.
@@ -179,20 +339,123 @@ impl StripPicker {
     }
 }
 
-/// `STRIP_FRAMES` frames evenly spaced over the `n` frames, side by side with 4 px gaps.
-fn write_strip(path: &Path, frames: &[u8], n: usize) -> Result<()> {
-    let gap = 4;
-    let w = STRIP_FRAMES * FRAME_SIZE + (STRIP_FRAMES - 1) * gap;
-    let h = FRAME_SIZE;
-    let mut img = vec![255u8; w * h * 3];
-    for i in 0..STRIP_FRAMES {
-        let f = if STRIP_FRAMES == 1 { 0 } else { i * (n - 1) / (STRIP_FRAMES - 1) };
-        let src = &frames[f * FRAME_BYTES..(f + 1) * FRAME_BYTES];
-        let x0 = i * (FRAME_SIZE + gap);
-        for y in 0..h {
-            let d = (y * w + x0) * 3;
+/// The frame index at which query `q` was asked: frame 0 is the start, one frame follows each
+/// control step, and each query but the last executes [`EXEC_HORIZON`] steps.
+pub fn alarm_frame(q: usize) -> usize {
+    q * EXEC_HORIZON
+}
+
+/// One frame of a strip.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StripCell {
+    /// Its index among the rollout's frames.
+    pub frame: usize,
+    /// Its time since the start (s).
+    pub t_s: f64,
+    /// Whether it is the first alarmed frame (the alarm query's).
+    pub alarm: bool,
+}
+
+impl StripCell {
+    /// Its caption: `t = 5.6 s`, or `ALARM  t = 5.6 s` on the alarm query's frame.
+    pub fn caption(&self) -> String {
+        if self.alarm { format!("ALARM  t = {:.1} s", self.t_s) } else { format!("t = {:.1} s", self.t_s) }
+    }
+}
+
+/// Which of `n` frames a strip of `slots` shows: evenly spaced from the first to the last,
+/// each distinct (fewer when `n < slots`); with an alarm at frame `alarm`, the pick nearest to
+/// it is moved onto it (not the first or last when there are three or more), so the alarm
+/// query's own frame is shown, and marked.
+pub fn strip_cells(n: usize, slots: usize, step_s: f64, alarm: Option<usize>) -> Vec<StripCell> {
+    let k = slots.min(n);
+    if k == 0 {
+        return Vec::new();
+    }
+    let mut picks: Vec<usize> = if k == 1 { vec![0] } else { (0..k).map(|i| i * (n - 1) / (k - 1)).collect() };
+    let alarm = alarm.map(|a| a.min(n - 1));
+    if let Some(a) = alarm
+        && !picks.contains(&a)
+    {
+        let movable = if k >= 3 { 1..k - 1 } else { 0..k };
+        let nearest = movable.min_by_key(|&i| picks[i].abs_diff(a)).expect("at least one pick");
+        picks[nearest] = a;
+        picks.sort_unstable();
+    }
+    picks.into_iter().map(|f| StripCell { frame: f, t_s: f as f64 * step_s, alarm: Some(f) == alarm }).collect()
+}
+
+/// The strip's geometry (pixels).
+struct StripLayout {
+    width: usize,
+    height: usize,
+}
+
+const MARGIN: usize = 8;
+const GAP: usize = 10;
+const BORDER: usize = 4;
+const TITLE_H: usize = 30;
+const CAPTION_H: usize = 28;
+const ALARM_RED: [u8; 3] = [214, 39, 40];
+
+impl StripLayout {
+    fn new(cells: usize) -> Self {
+        let cells = cells.max(1);
+        Self {
+            width: 2 * MARGIN + cells * FRAME_SIZE + (cells - 1) * GAP,
+            height: TITLE_H + FRAME_SIZE + CAPTION_H + MARGIN / 2,
+        }
+    }
+
+    /// The top-left corner of cell `i`'s frame.
+    fn frame_origin(i: usize) -> (usize, usize) {
+        (MARGIN + i * (FRAME_SIZE + GAP), TITLE_H)
+    }
+}
+
+/// The strip's pixels (RGB, row-major) without its text: the frames side by side on white,
+/// a red border around the alarm frame.
+fn strip_pixels(frames: &[u8], cells: &[StripCell]) -> (Vec<u8>, StripLayout) {
+    let layout = StripLayout::new(cells.len());
+    let w = layout.width;
+    let mut img = vec![255u8; w * layout.height * 3];
+    for (i, cell) in cells.iter().enumerate() {
+        let (x0, y0) = StripLayout::frame_origin(i);
+        if cell.alarm {
+            for y in y0 - BORDER..y0 + FRAME_SIZE + BORDER {
+                for x in x0 - BORDER..x0 + FRAME_SIZE + BORDER {
+                    img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&ALARM_RED);
+                }
+            }
+        }
+        let src = &frames[cell.frame * FRAME_BYTES..(cell.frame + 1) * FRAME_BYTES];
+        for y in 0..FRAME_SIZE {
+            let d = ((y0 + y) * w + x0) * 3;
             img[d..d + FRAME_SIZE * 3].copy_from_slice(&src[y * FRAME_SIZE * 3..(y + 1) * FRAME_SIZE * 3]);
         }
+    }
+    (img, layout)
+}
+
+/// Writes the strip of `cells` to `path`: `title` above, each frame's caption below it.
+fn write_strip(path: &Path, frames: &[u8], cells: &[StripCell], title: &str) -> Result<()> {
+    let (mut img, layout) = strip_pixels(frames, cells);
+    let (w, h) = (layout.width, layout.height);
+    {
+        let e = plot_error;
+        let root = BitMapBackend::with_buffer(&mut img, (w as u32, h as u32)).into_drawing_area();
+        let title_style = ("sans-serif", 18).into_font().color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
+        root.draw_text(title, &title_style, (MARGIN as i32, (TITLE_H / 2) as i32 - 2)).map_err(e)?;
+        for (i, cell) in cells.iter().enumerate() {
+            let (x0, y0) = StripLayout::frame_origin(i);
+            let colour = if cell.alarm { RGBColor(ALARM_RED[0], ALARM_RED[1], ALARM_RED[2]) } else { BLACK };
+            let font =
+                if cell.alarm { ("sans-serif", 17, FontStyle::Bold) } else { ("sans-serif", 17, FontStyle::Normal) };
+            let style = font.into_font().color(&colour).pos(Pos::new(HPos::Center, VPos::Center));
+            let at = ((x0 + FRAME_SIZE / 2) as i32, (y0 + FRAME_SIZE + BORDER + CAPTION_H / 2) as i32);
+            root.draw_text(&cell.caption(), &style, at).map_err(e)?;
+        }
+        root.present().map_err(e)?;
     }
     let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
     let mut enc = mujoco_rs::renderer::png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
@@ -200,4 +463,82 @@ fn write_strip(path: &Path, frames: &[u8], n: usize) -> Result<()> {
     enc.set_depth(mujoco_rs::renderer::png::BitDepth::Eight);
     enc.write_header()?.write_image_data(&img)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strips_span_the_episode_and_show_the_alarm_query_frame_marked() {
+        // 120 frames (12 s), alarm at query 7: frame 56, t = 5.6 s.
+        let cells = strip_cells(120, 8, 0.1, Some(alarm_frame(7)));
+        assert_eq!(cells.len(), 8);
+        let frames: Vec<usize> = cells.iter().map(|c| c.frame).collect();
+        assert_eq!(frames, [0, 17, 34, 56, 68, 85, 102, 119], "51 moved onto 56");
+        assert!(frames.windows(2).all(|w| w[0] < w[1]), "in time order, distinct");
+        let marked: Vec<&StripCell> = cells.iter().filter(|c| c.alarm).collect();
+        assert_eq!(marked.len(), 1, "one alarm mark");
+        assert_eq!(marked[0].frame, 56);
+        assert_eq!(marked[0].caption(), "ALARM  t = 5.6 s");
+        assert_eq!(cells[0].caption(), "t = 0.0 s");
+        assert_eq!(cells[7].caption(), "t = 11.9 s");
+        // Every frame before the mark is earlier than the alarm, every one after it later.
+        let at = cells.iter().position(|c| c.alarm).unwrap();
+        assert!(cells[..at].iter().all(|c| c.t_s < 5.6) && cells[at + 1..].iter().all(|c| c.t_s > 5.6));
+    }
+
+    #[test]
+    fn the_first_and_last_frames_stay_unless_the_alarm_is_on_them() {
+        // Alarm at the start: frame 0 is already shown and gets the mark.
+        let cells = strip_cells(200, 8, 0.1, Some(0));
+        assert_eq!(cells[0].frame, 0);
+        assert!(cells[0].alarm && cells.iter().filter(|c| c.alarm).count() == 1);
+        // Alarm one frame after the start: an interior pick moves, the start stays.
+        let cells = strip_cells(200, 8, 0.1, Some(1));
+        assert_eq!((cells[0].frame, cells[1].frame, cells[7].frame), (0, 1, 199));
+        assert!(cells[1].alarm);
+        // Alarm past the last frame (the episode ended at that query): the last frame is marked.
+        let cells = strip_cells(50, 8, 0.1, Some(alarm_frame(9)));
+        assert_eq!(cells.last().map(|c| (c.frame, c.alarm)), Some((49, true)));
+        // No alarm, no mark.
+        assert!(strip_cells(200, 8, 0.1, None).iter().all(|c| !c.alarm));
+    }
+
+    #[test]
+    fn short_episodes_give_fewer_distinct_frames() {
+        let cells = strip_cells(3, 8, 0.1, Some(2));
+        assert_eq!(cells.iter().map(|c| c.frame).collect::<Vec<_>>(), [0, 1, 2]);
+        assert!(cells[2].alarm);
+        let one = strip_cells(1, 8, 0.1, None);
+        assert_eq!(one.len(), 1);
+        assert!(strip_cells(0, 8, 0.1, Some(3)).is_empty());
+        // Two slots: the alarm frame may replace either end.
+        let two = strip_cells(10, 2, 0.1, Some(3));
+        assert_eq!(two.iter().map(|c| c.frame).collect::<Vec<_>>(), [3, 9]);
+    }
+
+    #[test]
+    fn the_alarm_frame_alone_has_a_red_border() {
+        let n = 4;
+        // Frame i is filled with grey level 10 * (i + 1).
+        let frames: Vec<u8> = (0..n).flat_map(|i| std::iter::repeat_n(10 * (i as u8 + 1), FRAME_BYTES)).collect();
+        let cells = strip_cells(n, 3, 0.1, Some(1));
+        assert_eq!(cells.iter().map(|c| (c.frame, c.alarm)).collect::<Vec<_>>(), [(0, false), (1, true), (3, false)]);
+        let (img, layout) = strip_pixels(&frames, &cells);
+        assert_eq!(img.len(), layout.width * layout.height * 3);
+        let px = |x: usize, y: usize| -> [u8; 3] {
+            let i = (y * layout.width + x) * 3;
+            [img[i], img[i + 1], img[i + 2]]
+        };
+        for (i, cell) in cells.iter().enumerate() {
+            let (x0, y0) = StripLayout::frame_origin(i);
+            let grey = 10 * (cell.frame as u8 + 1);
+            assert_eq!(px(x0 + 5, y0 + 5), [grey; 3], "cell {i} shows frame {}", cell.frame);
+            let ring =
+                [px(x0 - 1, y0 + 50), px(x0 + FRAME_SIZE, y0 + 50), px(x0 + 50, y0 - 1), px(x0 + 50, y0 + FRAME_SIZE)];
+            let want = if cell.alarm { ALARM_RED } else { [255; 3] };
+            assert!(ring.iter().all(|&p| p == want), "cell {i}: border {ring:?}");
+        }
+    }
 }

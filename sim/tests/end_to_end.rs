@@ -44,6 +44,22 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
         assert!(stdout.contains(row), "table lacks {row}:\n{stdout}");
     }
     assert_eq!(provider.counters.rejected.load(Ordering::Relaxed), 0, "every VLM request was well formed");
+    // stderr is not a terminal here: progress is plain lines with counts and rate, no `\r`.
+    assert!(!stderr.contains('\r'), "a carriage return in the progress log:\n{stderr}");
+    for phase in ["calibration: ", "in_distribution: 1/1 rollouts", "large_object: 1/1", "stuck_object: 1/1"] {
+        assert!(stderr.contains(phase) && stderr.contains("rollouts/s"), "no progress line {phase:?}:\n{stderr}");
+    }
+    // The detector table's columns line up: its header, rules and rows are one width (the
+    // last column is right-aligned), and every row starts its TP column at the same offset.
+    let table: Vec<&str> = stdout
+        .lines()
+        .skip_while(|l| !l.starts_with("split") || !l.contains("detector"))
+        .take_while(|l| !l.is_empty())
+        .collect();
+    assert!(table.len() > 20, "no detector table:\n{stdout}");
+    assert!(table.iter().all(|l| l.len() == table[0].len()), "ragged table:\n{}", table.join("\n"));
+    let tp = table[0].find(" TP").unwrap();
+    assert!(table[2..].iter().all(|l| l.as_bytes()[tp] == b' ' || l.starts_with('-')), "{}", table.join("\n"));
 
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
     for split in ["in_distribution", "large_object", "stuck_object"] {
@@ -59,6 +75,18 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
         }
         let counted = ["tp", "fp", "tn", "fn"].iter().map(|k| d[k].as_u64().unwrap()).sum::<u64>();
         assert_eq!(counted, 3, "every test episode is counted once for {det}");
+    }
+    // The band threshold from the same calibration episodes, beside the constant one; AUROC
+    // per detector (null where one outcome is missing).
+    assert!(stdout.contains("constant vs band threshold"), "{stdout}");
+    assert!(out.path().join("calibration-band.toml").is_file());
+    let band = sentinel_core::calibration::CalibrationFile::load(&out.path().join("calibration-band.toml")).unwrap();
+    assert_eq!(band.threshold, sentinel_core::calibration::ThresholdKind::Band);
+    for det in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse"] {
+        let counted =
+            ["tp", "fp", "tn", "fn"].iter().map(|k| json["band"]["combined"][det][k].as_u64().unwrap()).sum::<u64>();
+        assert_eq!(counted, 3, "{det} under the band: {json}");
+        assert!(json["detectors"][det].get("auroc").is_some(), "{json}");
     }
     // The daemon recorded every episode; the live alarms agree with the offline re-score.
     assert_eq!(json["live_vs_offline"]["alarms_agree"], json["live_vs_offline"]["episodes"], "{json}");

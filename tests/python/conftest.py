@@ -19,7 +19,7 @@ def sentinel_bin():
     candidates = [ROOT / "target" / p / "sentinel" for p in ("release", "debug")]
     found = [c for c in candidates if c.exists()]
     if not found:
-        pytest.fail("no sentinel binary: build it (cargo build -p sentinel-core) or set SENTINEL_BIN")
+        pytest.fail("no sentinel binary: build it (cargo build -p sentinel-cli) or set SENTINEL_BIN")
     return str(max(found, key=lambda c: c.stat().st_mtime))
 
 

@@ -152,3 +152,72 @@ def test_plots_are_written(tmp_path, episodes):
     assert svg.startswith("<svg") and "polyline" in svg
     run("evaluate", "--calibration", out, root / "test", "--plots", tmp_path / "png", "--plot-format", "png")
     assert (tmp_path / "png" / "stac_kl_reverse.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def numpy_band(trajectories, delta, floor_fraction=0.1):
+    """The band of docs/offline-tools.md in NumPy: fit on even positions, conformal width on odd."""
+    fit, cal = trajectories[0::2], trajectories[1::2]
+    longest = max(len(t) for t in fit)
+    held = np.array([[t[min(q, len(t) - 1)] for q in range(longest)] for t in fit])
+    mean, std = held.mean(axis=0), held.std(axis=0)
+    scale = np.maximum(std, floor_fraction * std.max())
+
+    def at(arr, q):
+        return arr[min(q, len(arr) - 1)]
+
+    excursions = np.sort([max((t[q] - at(mean, q)) / at(scale, q) for q in range(len(t))) for t in cal])
+    width = excursions[conformal_rank(len(cal), delta) - 1]
+    return mean, scale, width
+
+
+def test_band_threshold_auroc_and_detection_time_percentiles_match_numpy(tmp_path, episodes):
+    from sklearn.metrics import roc_auc_score
+
+    root, cal, test, scores = episodes
+    delta = 0.2
+    out = tmp_path / "band.toml"
+    res = run("calibrate", root / "cal", "--delta", delta, "--threshold", "band", "--out", out)
+    assert "band" in res.stdout
+    file = tomllib.loads(out.read_text())
+    assert file["threshold"] == "band" and sorted(file["bands"]) == sorted(file["thresholds"])
+    for det, band in file["bands"].items():
+        trajectories = [np.array(terminal(scores[str(p)], det)) for p in sorted(cal)]
+        mean, scale, width = numpy_band(trajectories, delta)
+        np.testing.assert_allclose(band["mean"], mean, rtol=1e-12, atol=1e-15, err_msg=det)
+        np.testing.assert_allclose(band["scale"], scale, rtol=1e-12, atol=1e-15, err_msg=det)
+        assert band["width"] == pytest.approx(width, rel=1e-12), det
+        assert (band["fit_episodes"], band["calibration_episodes"]) == (12, 12)
+
+    js = tmp_path / "eval.json"
+    run("evaluate", "--calibration", out, root / "test", "--json", js)
+    ev = json.loads(js.read_text())
+    assert ev["threshold"] == "band"
+    for det, band in file["bands"].items():
+        mean, scale, width = (np.array(band["mean"]), np.array(band["scale"]), band["width"])
+        labels, finals, times = [], [], []
+        running = {i: [] for i in range(3)}
+        longest = max(len(terminal(scores[str(p)], det)) - 1 for p in test) * K / RATE
+        for p in test:
+            s = np.array(terminal(scores[str(p)], det))
+            success = json.loads((p / "episode.json").read_text())["success"]
+            limit = mean[np.minimum(np.arange(len(s)), len(mean) - 1)] + width * scale[np.minimum(np.arange(len(s)), len(mean) - 1)]
+            alarm = s > limit
+            got = ev["per_episode"][[str(e["path"]) for e in ev["per_episode"]].index(str(p))]["first_alarm_s"][det]
+            want = int(np.argmax(alarm)) * K / RATE if alarm.any() else None
+            assert got == (pytest.approx(want) if want is not None else None), (det, p)
+            if alarm.any() and not success:
+                times.append(want)
+            labels.append(0 if success else 1)
+            finals.append(s[-1])
+            for i, f in enumerate((0.25, 0.5, 0.75)):
+                q = max([q for q in range(len(s)) if q * K / RATE <= f * longest] or [0])
+                running[i].append(s[q])
+        d = ev["detectors"][det]
+        assert d["auroc"] == pytest.approx(roc_auc_score(labels, finals), abs=1e-12), det
+        for i in range(3):
+            assert d["auroc_running"][i]["auroc"] == pytest.approx(roc_auc_score(labels, running[i]), abs=1e-12)
+        if times:
+            assert d["detection_time_median_s"] == pytest.approx(np.percentile(times, 50))
+            assert d["detection_time_p90_s"] == pytest.approx(np.percentile(times, 90))
+        else:
+            assert d["detection_time_median_s"] is None

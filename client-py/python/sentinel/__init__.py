@@ -11,20 +11,47 @@ Online (a running ``sentineld``)::
             np.copyto(buf, policy.sample())    # fill in place: nothing else is copied
             v = ep.check(buf)                  # GIL released while the daemon scores it
             if v.alarm:
-                break
-        ep.end(success=True)
+                break                          # stop the robot; label only what you know
+        ep.end(success=None)
+
+Asynchronous: ``ep.submit(buf)`` returns once the query is published; execute the chunk, then
+``ep.verdict()`` (or the next ``submit``) gives its verdict.
 
 Offline (no daemon): `stac` for one pair of batches, `score_episode` for a recorded episode.
 """
 
-from ._client import DETECTOR_NAMES, Episode, Monitor, Verdict, connect, daemon_status
-from ._native import PROTOCOL_VERSION
+from ._client import (
+    DETECTOR_NAMES,
+    CalibratedTask,
+    Episode,
+    Monitor,
+    RejectedCalibration,
+    StatusDetail,
+    Verdict,
+    connect,
+    daemon_status,
+    status_detail,
+)
+from ._native import PROTOCOL_VERSION, __version__
 from ._offline import EpisodeScores, StacDistances, score_episode, stac
-from .errors import EpisodeEnded, InvalidInput, MonitorUnavailable, ProtocolMismatch, Rejected, SentinelError
+from .errors import (
+    EpisodeEnded,
+    InvalidInput,
+    MonitorUnavailable,
+    ProtocolMismatch,
+    Rejected,
+    SentinelError,
+    UncalibratedWarning,
+)
 
 __all__ = [
+    "__version__",
     "connect",
     "daemon_status",
+    "status_detail",
+    "StatusDetail",
+    "CalibratedTask",
+    "RejectedCalibration",
     "Monitor",
     "Episode",
     "Verdict",
@@ -38,6 +65,7 @@ __all__ = [
     "ProtocolMismatch",
     "Rejected",
     "EpisodeEnded",
+    "UncalibratedWarning",
     "DETECTOR_NAMES",
     "PROTOCOL_VERSION",
 ]

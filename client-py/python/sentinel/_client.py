@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import warnings
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Type, Union
@@ -10,9 +12,19 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Type, Union
 import numpy as np
 
 from . import _native
-from .errors import InvalidInput, MonitorUnavailable
+from .errors import InvalidInput, MonitorUnavailable, UncalibratedWarning
 
-__all__ = ["connect", "Monitor", "Episode", "Verdict", "daemon_status"]
+__all__ = [
+    "connect",
+    "Monitor",
+    "Episode",
+    "Verdict",
+    "daemon_status",
+    "status_detail",
+    "StatusDetail",
+    "CalibratedTask",
+    "RejectedCalibration",
+]
 
 #: Names of the fixed detector slots of a verdict, in slot order.
 DETECTOR_NAMES: Tuple[str, ...] = tuple(_native.DETECTOR_NAMES)
@@ -102,6 +114,11 @@ class Episode:
     shape ``(0, h, A)``): indexing or filling it raises, and passing it to `check` raises
     `InvalidInput`. Views *derived* from it (slices, ``torch.from_numpy``) are not tracked:
     don't keep them past the check.
+
+    Asynchronous check: ``ep.submit(buf)`` takes the same arguments as `check` and returns as
+    soon as the request is published, so the policy executes its chunk while the daemon scores
+    it; ``ep.verdict()`` (or the next `submit`, which returns it) collects the verdict. One query
+    is in flight at a time.
     """
 
     def __init__(self, native: _native.NativeEpisode, monitor: "Monitor") -> None:
@@ -155,6 +172,18 @@ class Episode:
         return self._native.uncalibrated
 
     @property
+    def uncalibrated_reason(self) -> Optional[str]:
+        """Why the task is uncalibrated although a calibration file names it: the daemon's reason
+        for rejecting the file (also warned as `UncalibratedWarning` at begin). None when the
+        task is calibrated or has no calibration file at all."""
+        return self._native.uncalibrated_reason
+
+    @property
+    def pending(self) -> bool:
+        """Whether a submitted query's verdict awaits collection (`verdict`)."""
+        return self._native.pending
+
+    @property
     def ended(self) -> bool:
         """Whether the episode was ended."""
         return self._native.ended
@@ -184,9 +213,50 @@ class Episode:
         `scalars`: the per-query scalars named at begin, as a mapping name -> value or a sequence
         in that order.
 
-        Raises `InvalidInput` (shape, dtype, NaN/inf, a stale loaned view), `MonitorUnavailable`
-        (daemon dead, restarted, or no answer within the timeout), `EpisodeEnded`.
+        Raises `InvalidInput` (shape, dtype, NaN/inf, a stale loaned view, a submitted query
+        whose verdict is not collected), `MonitorUnavailable` (daemon dead, restarted, or no
+        answer within the timeout), `EpisodeEnded`.
         """
+        if self.pending:
+            raise InvalidInput(
+                f"query {self.next_query} was submitted and its verdict is not collected: call ep.verdict() "
+                "before ep.check()"
+            )
+        loan = self._prepare(batch, executed, scalars)
+        raw = self._native.check(loan)
+        return Verdict._from_raw(raw, self._slot_names)
+
+    def submit(self, batch: Any, executed: Any = None, scalars: ScalarsArg = None) -> Optional[Verdict]:
+        """Asynchronous check: sends one query (same arguments, loan rules and errors as `check`)
+        and returns as soon as the request is published, without waiting for the daemon. Collect
+        the verdict with `verdict`.
+
+        If the previous submitted query's verdict was not collected, `submit` first waits for it
+        and returns it (else None); if that verdict is an error, the error is raised and this
+        batch is not sent (a loaned view is given back: loan and fill again). The resend at half
+        the timeout that makes `check` retry-safe runs while the verdict is waited for, timed from
+        the submit.
+        """
+        loan = self._prepare(batch, executed, scalars)
+        raw = self._native.submit(loan)
+        return None if raw is None else Verdict._from_raw(raw, self._slot_names)
+
+    def verdict(self, timeout_s: Optional[float] = None) -> Optional[Verdict]:
+        """The verdict of the submitted query. `timeout_s` None: waits (GIL released) up to the
+        monitor's timeout counted from the submit, then raises `MonitorUnavailable` as `check`
+        does. `timeout_s` given (0: just look): waits at most that long and returns None if the
+        verdict has not come; the query stays submitted.
+
+        Raises `InvalidInput` when nothing was submitted; the daemon's refusals as `check`.
+        """
+        if timeout_s is not None and not (isinstance(timeout_s, (int, float)) and timeout_s >= 0):
+            raise InvalidInput(f"timeout_s must be a number of seconds >= 0 or None, got {timeout_s!r}")
+        raw = self._native.verdict(None if timeout_s is None else float(timeout_s))
+        return None if raw is None else Verdict._from_raw(raw, self._slot_names)
+
+    def _prepare(self, batch: Any, executed: Any, scalars: ScalarsArg) -> _native.Loan:
+        """The loan to send for one query: `batch` (the loaned view, or a copy of any array) with
+        `executed` and `scalars` written into it; every argument checked first."""
         exec_arr = None if executed is None else self._chunk(executed)
         scalar_arr = self._scalars(scalars)
         want_exec = exec_arr is not None
@@ -220,8 +290,7 @@ class Episode:
             np.copyto(slots, scalar_arr, casting="unsafe")
         self._loan = None
         self._with_executed = want_exec
-        raw = self._native.check(loan)
-        return Verdict._from_raw(raw, self._slot_names)
+        return loan
 
     def frame(self, image: Any, step: Optional[int] = None) -> None:
         """Publishes a camera frame, uint8 ``[H, W, 3]`` (made C-contiguous if it is not; one copy
@@ -242,7 +311,9 @@ class Episode:
         self._native.frame(int(step), np.ascontiguousarray(img))
 
     def end(self, success: Optional[bool] = None) -> None:
-        """Ends the episode with its success label (None: unknown). Gives back an unsent loan."""
+        """Ends the episode with its success label (None: unknown). Gives back an unsent loan; a
+        submitted query whose verdict was not collected is waited for first (its verdict is
+        discarded), so the daemon scored and recorded it before the end."""
         self._release_loan()
         self._native.end(None if success is None else bool(success))
 
@@ -389,7 +460,20 @@ class Monitor:
             None if rate_hz is None else float(rate_hz),
             [str(s) for s in scalars],
         )
+        reason = native.uncalibrated_reason
+        if reason is not None:
+            warnings.warn(
+                f"episode {native.id:#x} of task {task!r} runs UNCALIBRATED (scores only, never an alarm): "
+                f"the daemon rejected its calibration file: {reason}",
+                UncalibratedWarning,
+                stacklevel=2,
+            )
         return Episode(native, self)
+
+    def status_detail(self) -> "StatusDetail":
+        """The daemon's detailed status (what ``sentinel status`` shows): version, calibrations in
+        force and rejected, alarm counts, recording; see `StatusDetail`."""
+        return status_detail(self.prefix, self.timeout_s)
 
     def ensure_alive(self) -> None:
         """Raises `MonitorUnavailable` if the daemon died or is gone."""
@@ -421,3 +505,72 @@ def daemon_status(prefix: str = "sentinel", timeout_s: float = 2.0) -> Dict[str,
     """The daemon's counters (pid, uptime, clients, episodes, checks, compute-time percentiles
     in microseconds: p50, p99, p99.9, max), without registering as a client."""
     return dict(_native.daemon_status(prefix, float(timeout_s)))
+
+
+@dataclass(frozen=True)
+class CalibratedTask:
+    """A calibration in force: its task, file, quantile rule (``conformal`` / ``reference``),
+    threshold per detector, and when the daemon loaded it (Unix seconds)."""
+
+    task: str
+    file: str
+    quantile: str
+    thresholds: Dict[str, float]
+    loaded_unix_s: float
+
+
+@dataclass(frozen=True)
+class RejectedCalibration:
+    """A calibration file the daemon refuses: its `task` runs uncalibrated, `reason` says why."""
+
+    task: str
+    file: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class StatusDetail:
+    """The daemon's detailed status (``STATUS_DETAIL``, docs/wire.md; ``sentinel status``): the
+    main fields typed, the whole JSON document in `raw` (counters, compute-time percentiles,
+    limits, ``alarms`` per task, ``recording``, ``vlm``; keys may be added)."""
+
+    version: str
+    protocol_version: int
+    prefix: str
+    pid: int
+    uptime_s: float
+    calibrated: Tuple[CalibratedTask, ...]
+    rejected: Tuple[RejectedCalibration, ...]
+    alarms: Dict[str, Any]
+    raw: Dict[str, Any]
+
+    @staticmethod
+    def _from_json(text: str) -> "StatusDetail":
+        doc = json.loads(text)
+        cal = doc["calibration"]
+        return StatusDetail(
+            version=doc["version"],
+            protocol_version=int(doc["protocol_version"]),
+            prefix=doc["prefix"],
+            pid=int(doc["pid"]),
+            uptime_s=float(doc["uptime_s"]),
+            calibrated=tuple(
+                CalibratedTask(
+                    task=c["task"],
+                    file=c["file"],
+                    quantile=c["quantile"],
+                    thresholds={k: float(v) for k, v in c["thresholds"].items()},
+                    loaded_unix_s=float(c["loaded_unix_s"]),
+                )
+                for c in cal["calibrated"]
+            ),
+            rejected=tuple(RejectedCalibration(task=r["task"], file=r["file"], reason=r["reason"]) for r in cal["rejected"]),
+            alarms=dict(doc.get("alarms") or {}),
+            raw=doc,
+        )
+
+
+def status_detail(prefix: str = "sentinel", timeout_s: float = 2.0) -> StatusDetail:
+    """The detailed status of the daemon serving `prefix`, without registering as a client (works
+    with or without a VLM monitor). Raises `MonitorUnavailable` when no daemon answers."""
+    return StatusDetail._from_json(_native.daemon_status_detail(prefix, float(timeout_s)))

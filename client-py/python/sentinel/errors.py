@@ -9,6 +9,7 @@ __all__ = [
     "ProtocolMismatch",
     "Rejected",
     "EpisodeEnded",
+    "UncalibratedWarning",
 ]
 
 
@@ -41,3 +42,9 @@ class Rejected(SentinelError):
 
 class EpisodeEnded(SentinelError):
     """The episode was already ended (by this client, or aborted by the daemon)."""
+
+
+class UncalibratedWarning(UserWarning):
+    """An episode was begun on a task whose calibration file the daemon rejected (incomplete,
+    invalid): it runs uncalibrated, scores only and never raises an alarm. The message (and
+    `Episode.uncalibrated_reason`) says why; fix the file and the daemon reloads it."""

@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
-use sentinel_core::prompts::PromptVariant;
+use sentinel_core::vlm::PromptVariant;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, VlmError};

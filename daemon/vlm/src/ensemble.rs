@@ -1,6 +1,6 @@
 //! Prompt ensembling: the query's decision is the majority vote of its prompt variants (votes > n/2).
 
-use sentinel_core::prompts::Assessment;
+use sentinel_core::vlm::Assessment;
 
 use crate::config::UnparsablePolicy;
 use crate::status::VlmState;

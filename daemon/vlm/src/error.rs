@@ -61,7 +61,7 @@ pub enum VlmError {
     #[error("VLM episode: prompt variant `{variant}` needs {what}, and the task has none")]
     MissingReference {
         /// The variant.
-        variant: sentinel_core::prompts::PromptVariant,
+        variant: sentinel_core::vlm::PromptVariant,
         /// "a success video" or "goal images".
         what: &'static str,
     },

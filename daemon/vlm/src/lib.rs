@@ -33,7 +33,8 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
-//! Modules: [`config`] (TOML), [`frames`] (the video and JPEG), [`providers`] (OpenAI Chat
+//! Modules: [`config`] (TOML), [`prompts`] (the paper's prompt texts and the answer parser),
+//! [`frames`] (the video and JPEG), [`providers`] (OpenAI Chat
 //! Completions and compatible servers, Anthropic Messages, Gemini generateContent),
 //! [`transport`] (limits, timeouts, retries), [`schedule`], [`ensemble`] (majority vote),
 //! [`status`] (what the daemon reads), [`offline`] (one question about a recorded episode).
@@ -46,6 +47,7 @@ pub mod frames;
 pub mod local_provider;
 mod monitor;
 pub mod offline;
+pub mod prompts;
 pub mod providers;
 mod query;
 pub mod request;
@@ -61,5 +63,5 @@ pub use monitor::{VlmEpisode, VlmMonitor};
 pub use offline::{ask_once, ask_once_with_key, references_from_recordings};
 pub use query::{EpisodeInfo, ReferenceFrames};
 pub use secret::ApiKey;
-pub use sentinel_core::prompts::{Assessment, PromptVariant};
+pub use sentinel_core::vlm::{Assessment, PromptVariant};
 pub use status::{VlmAnswer, VlmQueryRecord, VlmState, VlmStatus};

@@ -5,7 +5,8 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use sentinel_core::prompts::{self, PromptVariant};
+use crate::prompts;
+use sentinel_core::vlm::PromptVariant;
 
 use crate::config::TaskVlmConfig;
 use crate::ensemble::{self, Vote};

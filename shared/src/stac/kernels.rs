@@ -51,20 +51,61 @@ pub(crate) fn min_into(cols: &mut [f32], d: &[f32]) {
 /// and adds `exp(-b (d[j] - shift))` to `cols[j]`. `a` is the MMD scale, `b` the KDE one.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 pub(crate) fn dual_exp_row(d: &[f32], a: f32, b: f32, shift: f32, cols: &mut [f32]) -> (f64, f64) {
+    // One register of lanes per sum: wider arrays make the compiler spill the exp's temporaries.
+    if multiversion::target::target_cfg_f!(target_feature = "avx512f") {
+        dual_exp_row_lanes::<16, true>(d, a, b, shift, cols)
+    } else {
+        dual_exp_row_lanes::<8, true>(d, a, b, shift, cols)
+    }
+}
+
+/// [`dual_exp_row`] without the column sums.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn dual_exp_row_no_cols(d: &[f32], a: f32, b: f32, shift: f32) -> (f64, f64) {
+    if multiversion::target::target_cfg_f!(target_feature = "avx512f") {
+        dual_exp_row_lanes::<16, false>(d, a, b, shift, &mut [])
+    } else {
+        dual_exp_row_lanes::<8, false>(d, a, b, shift, &mut [])
+    }
+}
+
+#[inline(always)]
+fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
+    d: &[f32],
+    a: f32,
+    b: f32,
+    shift: f32,
+    cols: &mut [f32],
+) -> (f64, f64) {
+    let mut sa = [0.0f32; L];
+    let mut sb = [0.0f32; L];
+    let bs = b * shift;
+    if !COLS {
+        let mut dc = d.chunks_exact(L);
+        for dch in &mut dc {
+            for l in 0..L {
+                sa[l] += exp_neg(-a * dch[l]);
+                sb[l] += exp_neg((-b).mul_add(dch[l], bs));
+            }
+        }
+        for &v in dc.remainder() {
+            sa[0] += exp_neg(-a * v);
+            sb[0] += exp_neg((-b).mul_add(v, bs));
+        }
+        return (sa.iter().map(|&v| v as f64).sum(), sb.iter().map(|&v| v as f64).sum());
+    }
     let cols = &mut cols[..d.len()];
-    let mut sa = [0.0f32; LANES];
-    let mut sb = [0.0f32; LANES];
     let mut body = |dch: &[f32], cch: &mut [f32]| {
-        for l in 0..LANES {
+        for l in 0..L {
             let ea = exp_neg(-a * dch[l]);
-            let eb = exp_neg(-b * (dch[l] - shift));
+            let eb = exp_neg((-b).mul_add(dch[l], bs));
             sa[l] += ea;
             sb[l] += eb;
             cch[l] += eb;
         }
     };
-    let mut dc = d.chunks_exact(LANES);
-    let mut cc = cols.chunks_exact_mut(LANES);
+    let mut dc = d.chunks_exact(L);
+    let mut cc = cols.chunks_exact_mut(L);
     for (dch, cch) in (&mut dc).zip(&mut cc) {
         body(dch, cch);
     }
@@ -72,8 +113,8 @@ pub(crate) fn dual_exp_row(d: &[f32], a: f32, b: f32, shift: f32, cols: &mut [f3
     // their kernel values are exp(-87), negligible like every underflowing term.
     let (dt, ct) = (dc.remainder(), cc.into_remainder());
     if !dt.is_empty() {
-        let mut dpad = [f32::INFINITY; LANES];
-        let mut cpad = [0.0f32; LANES];
+        let mut dpad = [f32::INFINITY; L];
+        let mut cpad = [0.0f32; L];
         dpad[..dt.len()].copy_from_slice(dt);
         cpad[..dt.len()].copy_from_slice(ct);
         body(&dpad, &mut cpad);
@@ -88,6 +129,37 @@ pub(crate) fn shifted_exp_into_cols(d: &[f32], b: f32, shifts: &[f32], cols: &mu
     let n = d.len();
     for ((c, &dv), &s) in cols[..n].iter_mut().zip(d).zip(&shifts[..n]) {
         *c += exp_neg(-b * (dv - s));
+    }
+}
+
+/// Whether every value is within `limit` in magnitude (NaN is not).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn all_within(v: &[f32], limit: f32) -> bool {
+    let mut bad = [0u32; LANES];
+    let mut chunks = v.chunks_exact(LANES);
+    for ch in &mut chunks {
+        for l in 0..LANES {
+            // `ok` is false for NaN too.
+            let ok = ch[l].abs() <= limit;
+            bad[l] |= u32::from(!ok);
+        }
+    }
+    bad.iter().all(|&b| b == 0) && chunks.remainder().iter().all(|x| x.abs() <= limit)
+}
+
+/// `acc[c] += v[c]` in float64.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn accumulate_f64(v: &[f32], acc: &mut [f64]) {
+    for (a, &x) in acc[..v.len()].iter_mut().zip(v) {
+        *a += x as f64;
+    }
+}
+
+/// `v[c] = (v[c] - mean[c])`, the difference taken in float64 and rounded once.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn centre(v: &mut [f32], mean: &[f64]) {
+    for (x, &m) in v.iter_mut().zip(mean) {
+        *x = (*x as f64 - m) as f32;
     }
 }
 
@@ -185,12 +257,75 @@ pub(crate) struct WindowCounts {
 /// the values in `lo..=hi` to `out` from `counts.inside` on (`out` must have room for all).
 pub(crate) fn window_filter(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F (checked above).
-        unsafe { window_filter_avx512(values, lo, hi, out, counts) };
-        return;
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked above).
+            unsafe { window_filter_avx512(values, lo, hi, out, counts) };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && out.len() >= counts.inside + values.len() + 8 {
+            // SAFETY: the CPU supports AVX2 (checked above) and `out` has 8 spare slots past
+            // every value this pass can write (each 8-lane store writes all 8 lanes).
+            unsafe { window_filter_avx2(values, lo, hi, out, counts) };
+            return;
+        }
     }
     window_filter_scalar(values, lo, hi, out, counts);
+}
+
+/// For each 8-bit lane mask, the lane indices of its set bits in order (then zeros): the
+/// permutation that packs the selected lanes to the front of an AVX2 register.
+#[cfg(target_arch = "x86_64")]
+static COMPRESS_LUT: [[u32; 8]; 256] = {
+    let mut lut = [[0u32; 8]; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut l, mut k) = (0, 0);
+        while l < 8 {
+            if m & (1 << l) != 0 {
+                lut[m][k] = l as u32;
+                k += 1;
+            }
+            l += 1;
+        }
+        m += 1;
+    }
+    lut
+};
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn window_filter_avx2(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
+    use std::arch::x86_64::*;
+    // Unsigned comparisons as signed ones after flipping the sign bit.
+    let sign = _mm256_set1_epi32(i32::MIN);
+    let vlo = _mm256_set1_epi32((lo ^ 0x8000_0000) as i32);
+    let vhi = _mm256_set1_epi32((hi ^ 0x8000_0000) as i32);
+    let zero = _mm256_setzero_si256();
+    let mut chunks = values.chunks_exact(8);
+    for ch in &mut chunks {
+        // SAFETY: `ch` holds 8 floats; the caller checked that `out` has room for 8 lanes
+        // at `inside` (at most one past every value seen so far).
+        unsafe {
+            let v = _mm256_loadu_si256(ch.as_ptr().cast());
+            let vs = _mm256_xor_si256(v, sign);
+            let z = _mm256_cmpeq_epi32(v, zero);
+            let lt = _mm256_cmpgt_epi32(vlo, vs);
+            let gt = _mm256_cmpgt_epi32(vs, vhi);
+            let zm = _mm256_movemask_ps(_mm256_castsi256_ps(z)) as u32;
+            let ltm = _mm256_movemask_ps(_mm256_castsi256_ps(lt)) as u32;
+            let gtm = _mm256_movemask_ps(_mm256_castsi256_ps(gt)) as u32;
+            let below = ltm & !zm;
+            let inside = !(ltm | gtm) & 0xff;
+            let perm = _mm256_loadu_si256(COMPRESS_LUT[inside as usize].as_ptr().cast());
+            let packed = _mm256_permutevar8x32_epi32(v, perm);
+            _mm256_storeu_si256(out.as_mut_ptr().add(counts.inside).cast(), packed);
+            counts.zeros += zm.count_ones() as usize;
+            counts.below += below.count_ones() as usize;
+            counts.inside += inside.count_ones() as usize;
+        }
+    }
+    window_filter_scalar(chunks.remainder(), lo, hi, out, counts);
 }
 
 fn window_filter_scalar(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
@@ -250,36 +385,38 @@ pub(crate) fn panel_index(d: usize, c: usize, j: usize) -> usize {
 }
 
 /// One register tile: rows `i0..i0 + R` of the packed `z` (`n x d`, row-major) against the
-/// `TILE_COLS` samples of panel `j0 / TILE_COLS`; writes
-/// `max(n_i + n_j - 2 <z_i, z_j>, 0)` to `out[r * out_stride + c]`.
+/// `W` samples `j0 + off..j0 + off + W` of panel `j0 / TILE_COLS` (`off + W <= TILE_COLS`);
+/// writes `max(n_i + n_j - 2 <z_i, z_j>, 0)` to `out[r * out_stride + off + c]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn sq_dist_tile<const R: usize>(
+fn sq_dist_tile<const R: usize, const W: usize>(
     z: &[f32],
     d: usize,
     i0: usize,
     panels: &[f32],
     j0: usize,
+    off: usize,
     norms: &[f32],
     out: &mut [f32],
     out_stride: usize,
 ) {
     let panel = &panels[j0 * d..(j0 + TILE_COLS) * d];
-    let mut acc = [[0.0f32; TILE_COLS]; R];
+    let rows = &z[i0 * d..(i0 + R) * d];
+    let mut acc = [[0.0f32; W]; R];
     for c in 0..d {
-        let col = &panel[c * TILE_COLS..(c + 1) * TILE_COLS];
+        let col = &panel[c * TILE_COLS + off..c * TILE_COLS + off + W];
         for (r, a) in acc.iter_mut().enumerate() {
-            let x = z[(i0 + r) * d + c];
-            for l in 0..TILE_COLS {
+            let x = rows[r * d + c];
+            for l in 0..W {
                 a[l] = x.mul_add(col[l], a[l]);
             }
         }
     }
-    let nj = &norms[j0..j0 + TILE_COLS];
+    let nj = &norms[j0 + off..j0 + off + W];
     for (r, a) in acc.iter().enumerate() {
         let ni = norms[i0 + r];
-        let o = &mut out[r * out_stride..r * out_stride + TILE_COLS];
-        for l in 0..TILE_COLS {
+        let o = &mut out[r * out_stride + off..r * out_stride + off + W];
+        for l in 0..W {
             o[l] = (-2.0f32).mul_add(a[l], ni + nj[l]).max(0.0);
         }
     }
@@ -306,15 +443,30 @@ pub(crate) fn sq_dist_block(
     debug_assert_eq!(j0 % TILE_COLS, 0);
     let full = (j1 - j0) / TILE_COLS * TILE_COLS;
     let mut i = 0;
-    while i + 4 <= rows {
-        for j in (0..full).step_by(TILE_COLS) {
-            sq_dist_tile::<4>(z, d, i0 + i, panels, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
-        }
-        i += 4;
+    // Register tiles: 4 rows x 32 samples (8 zmm accumulators) with AVX-512; with AVX2's 16
+    // registers, 2 x 32 (8 accumulators, 4 column registers and a broadcast: no spills; a
+    // 6 x 16 tile, the classic SGEMM shape, measured 10-25% slower here at D = 800).
+    macro_rules! tiles {
+        ($r:literal, $w:literal) => {
+            while i + $r <= rows {
+                for j in (0..full).step_by(TILE_COLS) {
+                    for off in (0..TILE_COLS).step_by($w) {
+                        let o = &mut out[i * out_stride + j..];
+                        sq_dist_tile::<$r, $w>(z, d, i0 + i, panels, j0 + j, off, norms, o, out_stride);
+                    }
+                }
+                i += $r;
+            }
+        };
+    }
+    if multiversion::target::target_cfg_f!(target_feature = "avx512f") {
+        tiles!(4, 32);
+    } else {
+        tiles!(2, 32);
     }
     while i < rows {
         for j in (0..full).step_by(TILE_COLS) {
-            sq_dist_tile::<1>(z, d, i0 + i, panels, j0 + j, norms, &mut out[i * out_stride + j..], out_stride);
+            sq_dist_tile::<1, 32>(z, d, i0 + i, panels, j0 + j, 0, norms, &mut out[i * out_stride + j..], out_stride);
         }
         i += 1;
     }
@@ -327,25 +479,80 @@ pub(crate) fn sq_dist_block(
     }
 }
 
-/// The upper triangle of `Z^T Z` (`d x d`, float64) from the panel-major pack: each entry is a
-/// dot product of two coordinate rows, which are contiguous within every panel. Padding
-/// samples of the last panel must be zero.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn gram_of_coordinates(panels: &[f32], d: usize, n_panels: usize, cov: &mut [f64]) {
-    for c1 in 0..d {
-        for c2 in c1..d {
-            let mut acc = [0.0f32; TILE_COLS];
-            for p in 0..n_panels {
-                let base = p * d * TILE_COLS;
-                let r1 = &panels[base + c1 * TILE_COLS..base + (c1 + 1) * TILE_COLS];
-                let r2 = &panels[base + c2 * TILE_COLS..base + (c2 + 1) * TILE_COLS];
-                for l in 0..TILE_COLS {
-                    acc[l] = r1[l].mul_add(r2[l], acc[l]);
-                }
-            }
-            cov[c1 * d + c2] = acc.iter().map(|&v| v as f64).sum();
+/// Rows and columns of one register tile of [`covariance_rows`]; the row count divides the
+/// column count so a tile's rows lie in one column block of the pack.
+pub(crate) const COV_ROWS: usize = 4;
+/// Coordinates per column block of [`pack_column_blocks`].
+pub(crate) const COV_COLS: usize = 16;
+/// Samples summed in float32 before a tile is added to its float64 totals.
+const COV_CHUNK: usize = 64;
+
+/// Repacks the row-major `z` (`n x d`) into column blocks for [`covariance_rows`]: block `b`
+/// holds coordinates `b * COV_COLS..` of every sample, `COV_COLS` floats per sample (zeros past
+/// `d`), so a tile streams through two contiguous blocks. `out` holds
+/// `d.div_ceil(COV_COLS) * n * COV_COLS` floats.
+pub(crate) fn pack_column_blocks(z: &[f32], n: usize, d: usize, out: &mut [f32]) {
+    for b in 0..d.div_ceil(COV_COLS) {
+        let (c0, w) = (b * COV_COLS, COV_COLS.min(d - b * COV_COLS));
+        let block = &mut out[b * n * COV_COLS..(b + 1) * n * COV_COLS];
+        for (s, dst) in block.chunks_exact_mut(COV_COLS).enumerate() {
+            dst[..w].copy_from_slice(&z[s * d + c0..s * d + c0 + w]);
+            dst[w..].fill(0.0);
         }
     }
+}
+
+/// The upper block triangle of `Z^T Z` (`d x d`, float64, row-major) from the column-block pack
+/// of [`pack_column_blocks`], as a packed GEMM: register tiles of `COV_ROWS x COV_COLS` entries,
+/// each sample adding `COV_ROWS` broadcast coordinates times `COV_COLS` contiguous ones, summed
+/// in float32 over `COV_CHUNK` samples, then in float64. Every entry on or above the diagonal is
+/// written (some below it too; callers mirror the upper triangle). One entry's sum never depends
+/// on how the tiles are shared out.
+///
+/// This call computes the `COV_ROWS` rows from `c1` on (a multiple of `COV_ROWS`) into `rows`
+/// (`d` floats per row, as many rows as it holds), so callers can share rows out.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn covariance_rows(blocks: &[f32], n: usize, d: usize, c1: usize, rows: &mut [f64]) {
+    debug_assert_eq!(c1 % COV_ROWS, 0);
+    let nb = d.div_ceil(COV_COLS);
+    let count = (rows.len() / d).min(COV_ROWS);
+    let a = &blocks[c1 / COV_COLS * n * COV_COLS..(c1 / COV_COLS + 1) * n * COV_COLS];
+    let off = c1 % COV_COLS;
+    for b2 in c1 / COV_COLS..nb {
+        let c2 = b2 * COV_COLS;
+        let cols = COV_COLS.min(d - c2);
+        let bb = &blocks[b2 * n * COV_COLS..(b2 + 1) * n * COV_COLS];
+        let tile = cov_tile(a, off, bb, n);
+        for (r, t) in tile.iter().enumerate().take(count) {
+            rows[r * d + c2..r * d + c2 + cols].copy_from_slice(&t[..cols]);
+        }
+    }
+}
+
+#[inline(always)]
+fn cov_tile(a: &[f32], off: usize, b: &[f32], n: usize) -> [[f64; COV_COLS]; COV_ROWS] {
+    let mut total = [[0.0f64; COV_COLS]; COV_ROWS];
+    let mut j = 0;
+    while j < n {
+        let end = (j + COV_CHUNK).min(n);
+        let mut acc = [[0.0f32; COV_COLS]; COV_ROWS];
+        let (ac, bc) = (&a[j * COV_COLS..end * COV_COLS], &b[j * COV_COLS..end * COV_COLS]);
+        for (ar, br) in ac.chunks_exact(COV_COLS).zip(bc.chunks_exact(COV_COLS)) {
+            let x = &ar[off..off + COV_ROWS];
+            for r in 0..COV_ROWS {
+                for l in 0..COV_COLS {
+                    acc[r][l] = x[r].mul_add(br[l], acc[r][l]);
+                }
+            }
+        }
+        for (t, a) in total.iter_mut().zip(&acc) {
+            for l in 0..COV_COLS {
+                t[l] += a[l] as f64;
+            }
+        }
+        j = end;
+    }
+    total
 }
 
 /// The minimum of a row.

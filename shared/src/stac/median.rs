@@ -22,7 +22,8 @@ impl PairMedian {
     /// Buffers for up to `max_points` pooled samples.
     pub(crate) fn new(max_points: usize) -> Self {
         let pairs = max_points * max_points.saturating_sub(1) / 2;
-        Self { sample: Vec::with_capacity(SAMPLES), window: vec![0; pairs] }
+        // 8 spare slots: the AVX2 filter stores whole 8-lane registers.
+        Self { sample: Vec::with_capacity(SAMPLES), window: vec![0; pairs + 8] }
     }
 
     /// The median over every pair `i < j` of `n` points of the nonzero squared distances,
@@ -159,7 +160,8 @@ mod tests {
     fn scalar_and_vector_filters_agree() {
         let v: Vec<f32> = (0..1000).map(|i| ((i * 37) % 101) as f32).collect();
         let (lo, hi) = (10.0f32.to_bits(), 60.0f32.to_bits());
-        let (mut a, mut b) = (vec![0u32; 1000], vec![0u32; 1000]);
+        // Room for the 8-lane stores of the AVX2 filter, so that path is the one tested.
+        let (mut a, mut b) = (vec![0u32; 1008], vec![0u32; 1008]);
         let (mut ca, mut cb) = (WindowCounts::default(), WindowCounts::default());
         window_filter(&v, lo, hi, &mut a, &mut ca);
         super::super::kernels::window_filter_scalar_for_tests(&v, lo, hi, &mut b, &mut cb);

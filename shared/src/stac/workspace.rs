@@ -59,11 +59,11 @@ pub struct StacWorkspace {
     sq_dist: Vec<f32>,
     /// `D x D` pooled covariance when `D <= n` (the cheaper Lanczos operator).
     cov: Vec<f64>,
+    /// The packs in column blocks for the covariance kernel (see `kernels::pack_column_blocks`).
+    zc: Vec<f32>,
     norms: Vec<f32>,
     row_min: Vec<f32>,
     col_min: Vec<f32>,
-    col_acc: Vec<f32>,
-    spare_acc: Vec<f32>,
     own: Vec<f64>,
     cross_row: Vec<f64>,
     cross_col: Vec<f64>,
@@ -71,6 +71,48 @@ pub struct StacWorkspace {
     zt: Vec<f32>,
     median: PairMedian,
     lanczos: LanczosBuffers,
+    /// Per row-block column sums of the kernel passes, `ceil(n / SUM_ROWS) x n`: each block sums
+    /// its own rows, and blocks are added in block order, so results do not depend on threads.
+    block_cols: Vec<f32>,
+    /// Per row `(sum exp(-a d), sum exp(-s d))` of the kernel passes.
+    row_sums: Vec<[f64; 2]>,
+    /// Whether to split a query over the current rayon pool (see [`StacWorkspace::set_parallel`]).
+    parallel: bool,
+}
+
+/// Rows per task of the squared-distance pass.
+const DIST_ROWS: usize = 12;
+/// Rows per block of the kernel-sum passes; fixed, so the reduction order is too.
+const SUM_ROWS: usize = 16;
+/// Pooled samples below which a query runs on the calling thread (the split costs more).
+const PARALLEL_MIN_POINTS: usize = 128;
+
+/// Runs `f(index, chunk)` over `data.chunks_mut(size)`, on the current rayon pool if `parallel`.
+fn for_chunks<T: Send>(parallel: bool, data: &mut [T], size: usize, f: impl Fn(usize, &mut [T]) + Sync + Send) {
+    use rayon::prelude::*;
+    if parallel {
+        data.par_chunks_mut(size).enumerate().for_each(|(i, c)| f(i, c));
+    } else {
+        data.chunks_mut(size).enumerate().for_each(|(i, c)| f(i, c));
+    }
+}
+
+/// [`for_chunks`] over two buffers chunked side by side.
+#[allow(clippy::type_complexity)]
+fn for_chunks2<A: Send, B: Send>(
+    parallel: bool,
+    a: &mut [A],
+    size_a: usize,
+    b: &mut [B],
+    size_b: usize,
+    f: impl Fn(usize, &mut [A], &mut [B]) + Sync + Send,
+) {
+    use rayon::prelude::*;
+    if parallel {
+        a.par_chunks_mut(size_a).zip(b.par_chunks_mut(size_b)).enumerate().for_each(|(i, (x, y))| f(i, x, y));
+    } else {
+        a.chunks_mut(size_a).zip(b.chunks_mut(size_b)).enumerate().for_each(|(i, (x, y))| f(i, x, y));
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -99,23 +141,26 @@ impl StacWorkspace {
     pub fn new(geometry: OverlapGeometry, max_batch: usize) -> Self {
         let d = geometry.dim();
         let n = 2 * max_batch;
-        let lanczos_dim = d.min(n);
+        // The Gram operator (dimension n, taken while 2 D > n) or a covariance one (D <= n / 2).
+        let lanczos_dim = n.min(2 * d);
         Self {
             z: vec![0.0; n * d],
             mean: vec![0.0; d],
             sq_dist: vec![0.0; n * n],
             cov: vec![0.0; if d <= n { d * d } else { 0 }],
+            zc: vec![0.0; if d <= n { d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n } else { 0 }],
             norms: vec![0.0; n],
             row_min: vec![0.0; max_batch],
             col_min: vec![0.0; max_batch],
-            col_acc: vec![0.0; n],
-            spare_acc: vec![0.0; max_batch],
             own: vec![0.0; n],
             cross_row: vec![0.0; max_batch],
             cross_col: vec![0.0; max_batch],
             zt: vec![0.0; n.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS * d],
             median: PairMedian::new(n),
             lanczos: LanczosBuffers::new(lanczos_dim),
+            block_cols: vec![0.0; n.div_ceil(SUM_ROWS) * n],
+            row_sums: vec![[0.0; 2]; n],
+            parallel: true,
             geometry,
             max_batch,
         }
@@ -129,6 +174,20 @@ impl StacWorkspace {
     /// The largest batch it accepts.
     pub fn max_batch(&self) -> usize {
         self.max_batch
+    }
+
+    /// Whether a query's work is split over the current rayon pool (default: yes). The global
+    /// pool serves calls made outside any pool (`RAYON_NUM_THREADS` sets its size); the daemon
+    /// calls from inside its own pool's `install`, or turns this off for one thread, so no pool
+    /// is touched. Results are bit-identical either way and for any number of threads: the work
+    /// is cut into fixed blocks whose partial sums are added in block order.
+    pub fn set_parallel(&mut self, parallel: bool) {
+        self.parallel = parallel;
+    }
+
+    /// Whether this query's work would be split (see [`StacWorkspace::set_parallel`]).
+    fn split(&self, n: usize) -> bool {
+        self.parallel && n >= PARALLEL_MIN_POINTS && rayon::current_num_threads() > 1
     }
 
     /// The three distances between all samples of `prev` (its tail) and `curr` (its head).
@@ -221,49 +280,50 @@ impl StacWorkspace {
         let (steps, a, kept) = (g.overlap_steps(), g.action_dim(), g.kept());
         let (kdim, d) = (kept.len(), g.dim());
         let sides = [(Side::Prev, prev, prev_rows, g.exec()), (Side::Curr, curr, curr_rows, 0)];
-        let mean = &mut self.mean[..d];
-        mean.fill(0.0);
-        for &(_, batch, rows, first) in &sides {
-            for r in 0..rows.len() {
-                let chunk = batch.chunk(rows.get(r));
-                for t in 0..steps {
-                    let src = &chunk[(first + t) * a..(first + t + 1) * a];
-                    let dst = &mut mean[t * kdim..(t + 1) * kdim];
-                    for (m, &c) in dst.iter_mut().zip(kept) {
-                        *m += src[c] as f64;
-                    }
-                }
-            }
-        }
-        let n = (prev_rows.len() + curr_rows.len()) as f64;
-        mean.iter_mut().for_each(|m| *m /= n);
+        // Gather each overlap into its row of z (one copy when every dim is kept), then the
+        // pooled mean and the centring in vectorised passes over the rows.
         let mut row = 0;
         let mut ok = true;
         for &(_, batch, rows, first) in &sides {
             for r in 0..rows.len() {
                 let chunk = batch.chunk(rows.get(r));
                 let dst = &mut self.z[row * d..(row + 1) * d];
-                for t in 0..steps {
-                    let src = &chunk[(first + t) * a..(first + t + 1) * a];
-                    let out = &mut dst[t * kdim..(t + 1) * kdim];
-                    let m = &mean[t * kdim..(t + 1) * kdim];
-                    for ((o, &c), &mu) in out.iter_mut().zip(kept).zip(m) {
-                        let v = src[c];
-                        ok &= v.abs() <= MAX_MAGNITUDE;
-                        *o = (v as f64 - mu) as f32;
+                if kdim == a {
+                    dst.copy_from_slice(&chunk[first * a..(first + steps) * a]);
+                } else {
+                    for t in 0..steps {
+                        let src = &chunk[(first + t) * a..(first + t + 1) * a];
+                        for (o, &c) in dst[t * kdim..(t + 1) * kdim].iter_mut().zip(kept) {
+                            *o = src[c];
+                        }
                     }
                 }
-                for (c, &v) in dst.iter().enumerate() {
-                    self.zt[kernels::panel_index(d, c, row)] = v;
-                }
+                ok &= kernels::all_within(dst, MAX_MAGNITUDE);
                 row += 1;
             }
         }
-        // The last panel's padding samples must read as zeros (covariance sums over panels).
-        let n = prev_rows.len() + curr_rows.len();
-        for j in n..n.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS {
+        let n = row;
+        let mean = &mut self.mean[..d];
+        mean.fill(0.0);
+        for zi in self.z[..n * d].chunks_exact(d) {
+            kernels::accumulate_f64(zi, mean);
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        for zi in self.z[..n * d].chunks_exact_mut(d) {
+            kernels::centre(zi, mean);
+        }
+        // The panel-major transpose, panel by panel: contiguous writes, reads down the rows.
+        let panel = kernels::TILE_COLS;
+        for p in 0..n.div_ceil(panel) {
+            let out = &mut self.zt[p * d * panel..(p + 1) * d * panel];
+            let samples = panel.min(n - p * panel);
             for c in 0..d {
-                self.zt[kernels::panel_index(d, c, j)] = 0.0;
+                let o = &mut out[c * panel..(c + 1) * panel];
+                for (l, v) in o[..samples].iter_mut().enumerate() {
+                    *v = self.z[(p * panel + l) * d + c];
+                }
+                // The last panel's padding samples read as zeros.
+                o[samples..].fill(0.0);
             }
         }
         if ok {
@@ -286,16 +346,34 @@ impl StacWorkspace {
         unreachable!("a bad value was seen while packing")
     }
 
-    /// `lambda_max` of the pooled covariance (ddof = 1), through whichever of the `D x D`
-    /// covariance and the `n x n` Gram is smaller (they share their nonzero spectrum). The
-    /// Gram is read off the squared distances: on centred data `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`.
+    /// `lambda_max` of the pooled covariance (ddof = 1), through the cheapest of three
+    /// operators with the same nonzero spectrum: the `D x D` covariance formed by a packed
+    /// kernel (small `D`), the covariance applied as `Z^T (Z v)` straight from the pack
+    /// (`D <= n / 2`), and the `n x n` Gram read off the squared distances (larger `D`): on
+    /// centred data `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`. Costs per query, with `S` Lanczos
+    /// steps: `n D^2 / 2 + S D^2`, `2 S n D` and `S n^2` multiply-adds.
     fn pooled_lambda_max(&mut self, b1: usize, b2: usize) -> f64 {
         let n = b1 + b2;
         let d = self.geometry.dim();
         let scale = 1.0 / (n as f64 - 1.0).max(1.0);
-        if d <= n {
+        if 2 * d > n {
+            let op = GramFromDistances { d: &self.sq_dist[..n * n], norms: &self.norms[..n], n, scale };
+            return lambda_max(&op, &mut self.lanczos);
+        }
+        if d * (n / 2 + TYPICAL_LANCZOS_STEPS) >= 2 * TYPICAL_LANCZOS_STEPS * n {
+            let op =
+                CovarianceOfPack { z: &self.z[..n * d], n, d, scale, zv: std::cell::RefCell::new(&mut self.own[..n]) };
+            return lambda_max(&op, &mut self.lanczos);
+        }
+        {
+            let parallel = self.split(n);
             let cov = &mut self.cov[..d * d];
-            kernels::gram_of_coordinates(&self.zt, d, n.div_ceil(kernels::TILE_COLS), cov);
+            let zc = &mut self.zc[..d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n];
+            kernels::pack_column_blocks(&self.z[..n * d], n, d, zc);
+            let zc = &*zc;
+            for_chunks(parallel, cov, kernels::COV_ROWS * d, |task, rows| {
+                kernels::covariance_rows(zc, n, d, task * kernels::COV_ROWS, rows);
+            });
             for c1 in 0..d {
                 for c2 in c1..d {
                     let v = cov[c1 * d + c2] * scale;
@@ -304,9 +382,6 @@ impl StacWorkspace {
                 }
             }
             lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
-        } else {
-            let op = GramFromDistances { d: &self.sq_dist[..n * n], norms: &self.norms[..n], n, scale };
-            lambda_max(&op, &mut self.lanczos)
         }
     }
 
@@ -317,32 +392,53 @@ impl StacWorkspace {
     fn squared_distances(&mut self, b1: usize, b2: usize) {
         let n = b1 + b2;
         let d = self.geometry.dim();
+        let parallel = self.split(n);
         let (z, zt) = (&self.z[..n * d], &self.zt[..]);
         for i in 0..n {
             self.norms[i] = kernels::dot_f32(&z[i * d..(i + 1) * d], &z[i * d..(i + 1) * d]) as f32;
         }
-        let g = &mut self.sq_dist[..n * n];
-        const ROWS: usize = 4;
+        let norms = &self.norms[..n];
         let panel_start = |j: usize| j / kernels::TILE_COLS * kernels::TILE_COLS;
-        // Dxy first: its first tile may start left of b1, in Dxx's columns, which come next.
-        let j0 = panel_start(b1);
-        kernels::sq_dist_block(z, d, 0, b1, zt, j0, n, &self.norms, &mut g[j0..], n);
-        for (start, end) in [(0, b1), (b1, n)] {
-            let mut i = start;
-            while i < end {
-                let rows = ROWS.min(end - i);
-                // Tiles start on panels, so a block's first tile may reach left of the
-                // diagonal into the lower triangle, which nothing reads.
-                let j0 = panel_start(i + 1);
-                if i + 1 < end {
-                    kernels::sq_dist_block(z, d, i, rows, zt, j0, end, &self.norms, &mut g[i * n + j0..], n);
+        // Each task owns DIST_ROWS rows of the matrix; a row's values do not depend on the split.
+        for_chunks(parallel, &mut self.sq_dist[..n * n], DIST_ROWS * n, |task, g| {
+            let first = task * DIST_ROWS;
+            let last = first + g.len() / n;
+            // Sub-ranges that stay on one side of b1.
+            let cut = b1.clamp(first, last);
+            for (start, end) in [(first, cut), (cut, last)] {
+                if start == end {
+                    continue;
                 }
-                i += rows;
+                let local = |i: usize| (i - first) * n;
+                if start < b1 {
+                    // Dxy first: its first tile may start left of b1, in Dxx's columns, next.
+                    let j0 = panel_start(b1);
+                    kernels::sq_dist_block(z, d, start, end - start, zt, j0, n, norms, &mut g[local(start) + j0..], n);
+                }
+                let block_end = if start < b1 { b1 } else { n };
+                // Tiles start on panels, so the first tile may reach left of the diagonal
+                // into the lower triangle, which nothing reads.
+                let j0 = panel_start(start + 1);
+                if start + 1 < block_end {
+                    kernels::sq_dist_block(
+                        z,
+                        d,
+                        start,
+                        end - start,
+                        zt,
+                        j0,
+                        block_end,
+                        norms,
+                        &mut g[local(start) + j0..],
+                        n,
+                    );
+                }
+                for i in start..end {
+                    g[local(i) + i] = 0.0;
+                }
             }
-        }
-        for i in 0..n {
-            g[i * n + i] = 0.0;
-        }
+        });
+        let g = &self.sq_dist[..n * n];
         let col_min = &mut self.col_min[..b2];
         col_min.fill(f32::INFINITY);
         for i in 0..b1 {
@@ -363,58 +459,124 @@ impl StacWorkspace {
     /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
     fn kernel_sums(&mut self, b1: usize, b2: usize, a: f32, s: f32) -> (f64, f64, f64) {
         let n = b1 + b2;
-        let g = &self.sq_dist;
+        let parallel = self.split(n);
+        let g = &self.sq_dist[..n * n];
+        // Within both blocks: each row past its diagonal, its column terms into its block's sums.
+        let blocks = n.div_ceil(SUM_ROWS);
+        for_chunks2(
+            parallel,
+            &mut self.block_cols[..blocks * n],
+            n,
+            &mut self.row_sums[..n],
+            SUM_ROWS,
+            |blk, cols, sums| {
+                cols.fill(0.0);
+                for (r, out) in sums.iter_mut().enumerate() {
+                    let i = blk * SUM_ROWS + r;
+                    let end = if i < b1 { b1 } else { n };
+                    let row = &g[i * n + i + 1..i * n + end];
+                    let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, &mut cols[i + 1..end]);
+                    *out = [ra, rb];
+                }
+            },
+        );
         let own = &mut self.own[..n];
-        own.fill(1.0);
-        let cols = &mut self.col_acc[..n];
-        cols.fill(0.0);
         let mut within = [b1 as f64, b2 as f64];
-        for i in 0..n {
-            let (end, block) = if i < b1 { (b1, 0) } else { (n, 1) };
-            let row = &g[i * n + i + 1..i * n + end];
-            let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, &mut cols[i + 1..end]);
-            within[block] += 2.0 * ra;
-            own[i] += rb;
+        for (i, (o, &[ra, rb])) in own.iter_mut().zip(&self.row_sums[..n]).enumerate() {
+            within[usize::from(i >= b1)] += 2.0 * ra;
+            *o = 1.0 + rb;
         }
-        own.iter_mut().zip(cols.iter()).for_each(|(o, &c)| *o += c as f64);
+        sum_blocks_into(&self.block_cols[..blocks * n], n, own);
 
-        let cross_cols = &mut self.col_acc[..b2];
-        cross_cols.fill(0.0);
+        // Across: prev rows against curr columns, shifted by the row and column minima when
+        // some kernel values would underflow.
         let row_min = &self.row_min[..b1];
         let col_min = &self.col_min[..b2];
         let worst_row = row_min.iter().copied().fold(0.0f32, f32::max);
         let worst_col = col_min.iter().copied().fold(0.0f32, f32::max);
+        let shifted = !(worst_row * s < SAFE_EXPONENT && worst_col * s < SAFE_EXPONENT);
+        let blocks = b1.div_ceil(SUM_ROWS);
+        for_chunks2(
+            parallel,
+            &mut self.block_cols[..blocks * b2],
+            b2,
+            &mut self.row_sums[..b1],
+            SUM_ROWS,
+            |blk, cols, sums| {
+                cols.fill(0.0);
+                for (r, out) in sums.iter_mut().enumerate() {
+                    let i = blk * SUM_ROWS + r;
+                    let row = &g[i * n + b1..i * n + n];
+                    if shifted {
+                        let (ra, rb) = kernels::dual_exp_row_no_cols(row, a, s, row_min[i]);
+                        kernels::shifted_exp_into_cols(row, s, col_min, cols);
+                        *out = [ra, rb];
+                    } else {
+                        let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, cols);
+                        *out = [ra, rb];
+                    }
+                }
+            },
+        );
         let mut cross = 0.0f64;
-        if worst_row * s < SAFE_EXPONENT && worst_col * s < SAFE_EXPONENT {
-            for i in 0..b1 {
-                let row = &g[i * n + b1..i * n + n];
-                let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, cross_cols);
-                cross += ra;
-                self.cross_row[i] = rb.ln();
-            }
-            for (out, &c) in self.cross_col[..b2].iter_mut().zip(cross_cols.iter()) {
-                *out = (c as f64).ln();
-            }
-        } else {
-            let spare = &mut self.spare_acc[..b2];
-            for i in 0..b1 {
-                let row = &g[i * n + b1..i * n + n];
-                let (ra, rb) = kernels::dual_exp_row(row, a, s, row_min[i], spare);
-                cross += ra;
-                self.cross_row[i] = rb.ln() - (s * row_min[i]) as f64;
-                kernels::shifted_exp_into_cols(row, s, col_min, cross_cols);
-            }
-            for j in 0..b2 {
-                self.cross_col[j] = (cross_cols[j] as f64).ln() - (s * col_min[j]) as f64;
-            }
+        for (i, &[ra, rb]) in self.row_sums[..b1].iter().enumerate() {
+            cross += ra;
+            self.cross_row[i] = if shifted { rb.ln() - (s * row_min[i]) as f64 } else { rb.ln() };
+        }
+        let cross_col = &mut self.cross_col[..b2];
+        cross_col.fill(0.0);
+        sum_blocks_into(&self.block_cols[..blocks * b2], b2, cross_col);
+        for (j, c) in cross_col.iter_mut().enumerate() {
+            *c = if shifted { c.ln() - (s * col_min[j]) as f64 } else { c.ln() };
         }
         let (nb1, nb2) = (b1 as f64, b2 as f64);
         let mmd = within[0] / (nb1 * nb1) + within[1] / (nb2 * nb2) - 2.0 * cross / (nb1 * nb2);
         let (ln1, ln2) = (nb1.ln(), nb2.ln());
         // log p(y) = ln own_y - ln b2, log q(y) = cross_col - ln b1 (the KDE constants cancel).
+        let own = &self.own[..n];
         let forward = (0..b2).map(|j| (own[b1 + j].ln() - ln2) - (self.cross_col[j] - ln1)).sum::<f64>() / nb2;
         let reverse = (0..b1).map(|i| (own[i].ln() - ln1) - (self.cross_row[i] - ln2)).sum::<f64>() / nb1;
         (mmd, forward, reverse)
+    }
+}
+
+/// `out[j] += sum_b blocks[b * w + j]`, the blocks added in order, in float64.
+fn sum_blocks_into(blocks: &[f32], w: usize, out: &mut [f64]) {
+    for block in blocks.chunks_exact(w) {
+        for (o, &v) in out[..w].iter_mut().zip(block) {
+            *o += v as f64;
+        }
+    }
+}
+
+/// Lanczos steps assumed when choosing the cheapest `lambda_max` operator.
+const TYPICAL_LANCZOS_STEPS: usize = 32;
+
+/// The pooled covariance `scale * Z^T Z` applied as `Z^T (Z v)` from the row-major pack, with
+/// `zv` (`n` floats) as scratch.
+struct CovarianceOfPack<'a> {
+    z: &'a [f32],
+    n: usize,
+    d: usize,
+    scale: f64,
+    zv: std::cell::RefCell<&'a mut [f64]>,
+}
+
+impl SymmetricOperator for CovarianceOfPack<'_> {
+    fn dim(&self) -> usize {
+        self.d
+    }
+    fn apply(&self, v: &[f64], out: &mut [f64]) {
+        let (n, d) = (self.n, self.d);
+        let mut zv = self.zv.borrow_mut();
+        for (i, u) in zv[..n].iter_mut().enumerate() {
+            *u = self.scale * kernels::dot_f32_f64(&self.z[i * d..(i + 1) * d], &v[..d]);
+        }
+        let out = &mut out[..d];
+        out.fill(0.0);
+        for (i, &u) in zv[..n].iter().enumerate() {
+            kernels::axpy_f32_f64(&self.z[i * d..(i + 1) * d], u, out);
+        }
     }
 }
 

@@ -5,17 +5,17 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
-use sentinel_core::calibration::CalibrationFile;
+use sentinel_core::calibration::{CalibrationFile, ThresholdKind};
 use sentinel_core::metrics::{DetectionMetrics, EpisodeOutcome};
-use sentinel_core::score::Detector;
 use sentinel_core::task::VLM_ALARM;
 use sentinel_core::vlm::VlmRecord;
 use serde_json::{Map, Value, json};
 
 use crate::batch::{self, Scored};
+use crate::detection::{DetectorResult, evaluate};
 use crate::plots::{self, PlotFormat};
 use crate::settings::Setup;
-use crate::table::{Table, num};
+use sentinel_core::table::{Table, number};
 
 /// Flags of `sentinel evaluate`.
 #[derive(Debug, clap::Args)]
@@ -39,15 +39,6 @@ pub struct Args {
     /// Exit with an error if any episode could not be processed.
     #[arg(long)]
     pub strict: bool,
-}
-
-/// One detector's evaluation.
-pub struct DetectorResult {
-    pub detector: Detector,
-    pub threshold: f64,
-    pub metrics: DetectionMetrics,
-    /// Per scored episode (same order): seconds to the first alarm.
-    pub first_alarm_s: Vec<Option<f64>>,
 }
 
 pub fn run(args: Args) -> Result<ExitCode> {
@@ -106,7 +97,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 calibration.delta,
                 calibration.episodes
             );
-            let mut t = Table::new([
+            let mut t = Table::numeric([
                 "detector",
                 "threshold",
                 "TP",
@@ -118,16 +109,42 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 "accuracy",
                 "bal_acc",
                 "det_time_s",
-            ]);
+                "det_med_s",
+                "det_p90_s",
+                "AUROC",
+            ])
+            .without_header_rule();
+            let band = calibration.threshold == ThresholdKind::Band;
             for r in &results {
                 let name = r.detector.to_string();
                 let mark = if alarm_set.contains(&name.as_str()) { " *" } else { "" };
-                t.row(metrics_row(format!("{name}{mark}"), num(Some(r.threshold)), &r.metrics));
+                let threshold =
+                    if band { format!("band <= {}", number(Some(r.threshold))) } else { number(Some(r.threshold)) };
+                let mut row = metrics_row(format!("{name}{mark}"), threshold, &r.metrics);
+                row.push(number(r.auroc));
+                t.row(row)?;
             }
             for r in &vlm_rows {
-                t.row(metrics_row(r.name.to_string(), "-".into(), &r.metrics));
+                let mut row = metrics_row(r.name.to_string(), "-".into(), &r.metrics);
+                row.push("-".into());
+                t.row(row)?;
             }
             out!("{}", t.render());
+            if let Some(first) = results.first() {
+                let mut running = Table::numeric(
+                    std::iter::once("running AUROC".to_string())
+                        .chain(first.auroc_running.iter().map(|(at, _)| format!("t = {at:.1} s")))
+                        .collect::<Vec<_>>(),
+                )
+                .without_header_rule();
+                for r in &results {
+                    running.row(
+                        std::iter::once(r.detector.to_string()).chain(r.auroc_running.iter().map(|(_, a)| number(*a))),
+                    )?;
+                }
+                outln!("\nthreshold-free: AUROC of the cumulative score so far (failure positive)");
+                out!("{}", running.render());
+            }
             if let Some(r) = vlm_rows.first() {
                 outln!(
                     "\nvlm: the recorded VLM answers (vlm.json) of {} episode(s), alarm at the first query counted as \
@@ -229,38 +246,6 @@ fn vlm_rows(
     ]
 }
 
-/// Every calibrated detector the scored episodes have, in detector order.
-fn evaluate(calibration: &CalibrationFile, scored: &[Scored]) -> Vec<DetectorResult> {
-    let mut detectors: Vec<(Detector, f64)> =
-        calibration.thresholds.iter().filter_map(|(name, &t)| Some((name.parse().ok()?, t))).collect();
-    detectors.sort_by(|a, b| a.0.cmp(&b.0));
-    let mut out = Vec::new();
-    for (detector, threshold) in detectors {
-        let mut outcomes = Vec::new();
-        let mut first = Vec::new();
-        for s in scored {
-            let (Some(success), true) = (s.meta.success, s.scores.scores.contains_key(&detector)) else {
-                first.push(None); // keeps `first` aligned with `scored`
-                continue;
-            };
-            let q = s.scores.first_alarm(&detector, |v| calibration.quantile.alarm(v, threshold));
-            let t = q.map(|q| s.meta.query_seconds(q));
-            first.push(t);
-            outcomes.push(EpisodeOutcome { success, first_alarm_s: t });
-        }
-        if outcomes.is_empty() {
-            continue;
-        }
-        out.push(DetectorResult {
-            detector,
-            threshold,
-            metrics: DetectionMetrics::from_outcomes(&outcomes),
-            first_alarm_s: first,
-        });
-    }
-    out
-}
-
 fn to_json(
     args: &Args,
     calibration: &CalibrationFile,
@@ -276,6 +261,9 @@ fn to_json(
             let mut v = serde_json::to_value(r.metrics).expect("metrics serialise");
             v["threshold"] = json!(finite_or_string(r.threshold));
             v["episodes"] = json!(r.metrics.episodes());
+            v["auroc"] = json!(r.auroc);
+            v["auroc_running"] =
+                r.auroc_running.iter().map(|(at, a)| json!({"t_s": at, "auroc": a})).collect::<Vec<_>>().into();
             (r.detector.to_string(), v)
         })
         .collect();
@@ -305,6 +293,7 @@ fn to_json(
         "calibration": args.calibration,
         "task": calibration.task,
         "quantile": calibration.quantile,
+        "threshold": calibration.threshold,
         "delta": calibration.delta,
         "alarm": calibration.stac.alarm,
         "detectors": detectors,
@@ -328,10 +317,12 @@ fn metrics_row(name: String, threshold: String, m: &DetectionMetrics) -> Vec<Str
         m.fp.to_string(),
         m.tn.to_string(),
         m.fn_.to_string(),
-        num(m.tpr),
-        num(m.tnr),
-        num(m.accuracy),
-        num(m.balanced_accuracy),
-        num(m.detection_time_s),
+        number(m.tpr),
+        number(m.tnr),
+        number(m.accuracy),
+        number(m.balanced_accuracy),
+        number(m.detection_time_s),
+        number(m.detection_time_median_s),
+        number(m.detection_time_p90_s),
     ]
 }

@@ -1,11 +1,11 @@
-//! `sentinel`: Sentinel's offline tools for recorded rollouts.
+//! `sentinel`: Sentinel's command-line tool.
 //!
 //! - `sentinel score EPISODE` prints per-query STAC distances and cumulative scores;
 //! - `sentinel calibrate EPISODES... --out FILE` writes alarm thresholds from successful episodes;
 //! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots);
 //! - `sentinel status` shows a running `sentineld`;
-//! - `sentinel demo` and `sentinel vlm` run the binaries of the `sentinel-sim` and
-//!   `sentinel-vlm` crates.
+//! - `sentinel vlm EPISODE` asks the configured VLM about a recorded episode;
+//! - `sentinel demo` runs the end-to-end demo of the `sentinel-sim` crate.
 
 /// `println!` for results: a closed stdout (`sentinel ... | head`) ends the program quietly.
 macro_rules! outln {
@@ -19,13 +19,13 @@ macro_rules! out {
 
 mod batch;
 mod calibrate;
+mod detection;
 mod evaluate;
-mod forward;
 mod plots;
 mod score;
 mod settings;
 mod status;
-mod table;
+mod vlm;
 
 use clap::{Parser, Subcommand};
 
@@ -48,11 +48,11 @@ enum Command {
     Evaluate(evaluate::Args),
     /// Show the running sentineld: clients, open episodes, checks served, compute-time percentiles.
     Status(status::Args),
-    /// The end-to-end demo: a simulated robot, a diffusion policy, the daemon watching it
-    /// (runs `sentinel-sim demo`).
-    Demo(forward::Args),
-    /// Ask the configured VLM about a recorded episode (runs `sentinel-vlm`).
-    Vlm(forward::Args),
+    /// The end-to-end demo: a simulated robot, a diffusion policy, the daemon watching it.
+    #[cfg(feature = "demo")]
+    Demo(sentinel_sim::demo::DemoArgs),
+    /// Ask the configured VLM about a recorded episode, once, and print its answer and verdict.
+    Vlm(vlm::Args),
 }
 
 /// Writes to stdout; exits with success when the reader has gone (broken pipe).
@@ -80,8 +80,9 @@ fn main() -> std::process::ExitCode {
         Command::Calibrate(args) => calibrate::run(args),
         Command::Evaluate(args) => evaluate::run(args),
         Command::Status(args) => status::run(args),
-        Command::Demo(args) => forward::run("sentinel-sim", &["demo"], args, "cargo build --release -p sentinel-sim"),
-        Command::Vlm(args) => forward::run("sentinel-vlm", &[], args, "cargo build --release -p sentinel-vlm"),
+        #[cfg(feature = "demo")]
+        Command::Demo(args) => sentinel_sim::demo::run(&args).map(|_| std::process::ExitCode::SUCCESS),
+        Command::Vlm(args) => vlm::run(args),
     };
     match result {
         Ok(code) => code,

@@ -1,17 +1,12 @@
 //! `sentinel status`: what the running `sentineld` is doing (version, uptime, clients, open
 //! episodes, checks served, compute-time percentiles, calibrations in force and rejected,
 //! alarm counts, recording, limits), from one `STATUS_DETAIL` request on its `<prefix>/vlm`
-//! service (JSON, `docs/wire.md`). `--json` prints the daemon's JSON as it came.
-//!
-//! Speaks the wire protocol (`sentinel_core::wire`, `docs/wire.md`) with iceoryx2 directly:
-//! this binary lives in `sentinel-core`, which the Rust client crate depends on.
+//! service (JSON, `docs/wire.md`), sent by the Rust client. `--json` prints the daemon's JSON.
 
 use std::process::ExitCode;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use anyhow::{Context, Result, bail};
-use iceoryx2::prelude::*;
-use sentinel_core::wire::{ControlRequest, PROTOCOL_VERSION, ServiceNames, op};
+use anyhow::{Context, Result};
 use serde_json::Value;
 
 /// Arguments of `sentinel status`.
@@ -26,68 +21,6 @@ pub struct Args {
     /// Print the daemon's JSON instead of a summary.
     #[arg(long)]
     pub json: bool,
-}
-
-/// The iceoryx2 configuration: with `$SENTINEL_RUNTIME_DIR` (a daemon with a private domain,
-/// `service.runtime_dir`), the `iceoryx2.toml` the daemon wrote there.
-fn iceoryx2_config() -> Result<Config> {
-    let Some(dir) = std::env::var_os("SENTINEL_RUNTIME_DIR").filter(|v| !v.is_empty()) else {
-        return Ok(Config::global_config().clone());
-    };
-    let file = std::path::Path::new(&dir).join("iceoryx2.toml");
-    std::fs::File::open(&file).with_context(|| format!("SENTINEL_RUNTIME_DIR: cannot read {}", file.display()))?;
-    let path = FilePath::new(file.as_os_str().as_encoded_bytes())
-        .map_err(|e| anyhow::anyhow!("{} is not an iceoryx2 file path: {e:?}", file.display()))?;
-    Config::from_file(&path).map_err(|e| anyhow::anyhow!("cannot load {}: {e:?}", file.display()))
-}
-
-/// One STATUS_DETAIL round trip; polls (status is rare) instead of owning a wake-up service.
-fn query(prefix: &str, timeout: Duration) -> Result<(Vec<u8>, Value)> {
-    let names = ServiceNames::new(prefix)?;
-    let node = NodeBuilder::new()
-        .config(&iceoryx2_config()?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("creating an iceoryx2 node: {e:?}"))?;
-    let name = |n: String| ServiceName::new(&n).map_err(|e| anyhow::anyhow!("service name {n:?}: {e:?}"));
-    let service = node
-        .service_builder(&name(names.vlm())?)
-        .request_response::<ControlRequest, [u8]>()
-        .open()
-        .map_err(|e| anyhow::anyhow!("no sentineld serves prefix {prefix:?} ({e:?})"))?;
-    if service.dynamic_config().number_of_servers() == 0 {
-        bail!("no sentineld serves prefix {prefix:?}");
-    }
-    let client = service.client_builder().create().map_err(|e| anyhow::anyhow!("status client: {e:?}"))?;
-    let wake = node
-        .service_builder(&name(names.daemon_wake())?)
-        .event()
-        .open()
-        .map_err(|e| anyhow::anyhow!("opening {}: {e:?}", names.daemon_wake()))?
-        .notifier_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
-    let request = ControlRequest { op: op::STATUS_DETAIL, pid: std::process::id(), ..ControlRequest::default() };
-    let pending = client.send_copy(request).map_err(|e| anyhow::anyhow!("sending the status request: {e:?}"))?;
-    let _ = wake.notify();
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(answer) = pending.receive().map_err(|e| anyhow::anyhow!("receiving the status: {e:?}"))? {
-            let raw = answer.payload().to_vec();
-            let json: Value = serde_json::from_slice(&raw).context("the daemon's status is not JSON")?;
-            if json["error"].as_u64().unwrap_or(0) != 0 {
-                bail!("sentineld refused: code {}: {}", json["error"], json["message"].as_str().unwrap_or("?"));
-            }
-            if json["protocol_version"].as_u64() != Some(PROTOCOL_VERSION as u64) {
-                bail!("sentineld speaks protocol {}, this tool {PROTOCOL_VERSION}", json["protocol_version"]);
-            }
-            return Ok((raw, json));
-        }
-        if Instant::now() >= deadline {
-            bail!("sentineld (prefix {prefix:?}) did not answer within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
 }
 
 /// A JSON number for people: `-` when missing or null.
@@ -235,11 +168,12 @@ pub fn render(s: &Value) -> String {
 /// Runs `sentinel status`.
 pub fn run(args: Args) -> Result<ExitCode> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let (raw, json) = query(&args.prefix, Duration::from_millis(args.timeout_ms)).context("sentinel status")?;
+    let detail = sentinel_client::query_status_detail(&args.prefix, Duration::from_millis(args.timeout_ms))
+        .with_context(|| format!("sentinel status (prefix {:?})", args.prefix))?;
     if args.json {
-        println!("{}", String::from_utf8_lossy(&raw));
+        outln!("{}", serde_json::to_string_pretty(&detail.json)?);
     } else {
-        print!("{}", render(&json));
+        out!("{}", render(&detail.json));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,58 +1,47 @@
-//! `sentinel-vlm EPISODE [--at SECONDS] [--config VLM.toml]` (also `sentinel vlm ...`): asks the
-//! configured VLM, once, about a recorded episode (its frames.npy and frame_steps.npy, the
-//! description and time limit of its episode.json) and prints the answer and the parsed verdict.
+//! `sentinel vlm EPISODE [--at SECONDS] [--config VLM.toml]`: asks the configured VLM, once,
+//! about a recorded episode (its frames.npy and frame_steps.npy, the description and time
+//! limit of its episode.json) and prints the answer and the parsed verdict.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
-use clap::Parser;
 use sentinel_core::episode::Episode;
 use sentinel_vlm::{
     EpisodeInfo, Frame, ReferenceFrames, StampedFrame, VlmConfig, VlmState, ask_once, references_from_recordings,
 };
 
-/// Ask the configured VLM about a recorded episode.
-#[derive(Parser, Debug)]
-#[command(name = "sentinel-vlm", version, about)]
-struct Args {
+/// Arguments of `sentinel vlm`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
     /// The recorded episode's folder (sentinel.episode.v1 with frames.npy).
-    episode: PathBuf,
+    pub episode: PathBuf,
     /// Ask about the episode at this time in seconds (default: its last frame).
     #[arg(long, value_name = "SECONDS")]
-    at: Option<f64>,
+    pub at: Option<f64>,
     /// The VLM configuration (docs/vlm.md); the API key comes from the variable it names. The
     /// default, relative to the current folder, is the shipped example: a local
     /// OpenAI-compatible server at http://localhost:8000/v1 that needs no key.
     #[arg(long, value_name = "VLM.toml", default_value = "config/vlm.toml")]
-    config: PathBuf,
+    pub config: PathBuf,
     /// Successful recorded episodes of the task (episode folders inside), for the success-video
     /// and goal-image prompts (default: the episode's sibling folders).
     #[arg(long, value_name = "DIR")]
-    references: Option<PathBuf>,
+    pub references: Option<PathBuf>,
     /// The time limit in seconds, when episode.json has none.
     #[arg(long, value_name = "SECONDS")]
-    time_limit: Option<f64>,
+    pub time_limit: Option<f64>,
     /// The task description, when episode.json has none.
     #[arg(long)]
-    description: Option<String>,
+    pub description: Option<String>,
     /// Print the query record (every answer, the decision) as JSON instead of text.
     #[arg(long)]
-    json: bool,
+    pub json: bool,
 }
 
-fn main() -> ExitCode {
-    match run(Args::parse()) {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
-}
-
-fn run(args: Args) -> anyhow::Result<ExitCode> {
+/// Runs `sentinel vlm`: exit status 2 when the VLM's verdict is `unavailable`.
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if !args.config.exists() {
         bail!(
             "no VLM configuration at {} (relative to {}): give one with --config FILE \
@@ -100,9 +89,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let record = ask_once(&config, &info, &frames, args.at).context("asking the VLM")?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&record)?);
+        outln!("{}", serde_json::to_string_pretty(&record)?);
     } else {
-        println!(
+        outln!(
             "{} at t = {:.2} s (step {}), {} frame(s) of video, model {}",
             args.episode.display(),
             record.time_s,
@@ -111,14 +100,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             config.provider.model
         );
         for answer in &record.answers {
-            println!("\n--- {} ({} image(s), {:.1} s) ---", answer.variant, answer.images, answer.latency_s);
+            outln!("\n--- {} ({} image(s), {:.1} s) ---", answer.variant, answer.images, answer.latency_s);
             match (&answer.text, &answer.error) {
-                (Some(text), _) => println!("{}", text.trim_end()),
-                (None, Some(error)) => println!("no answer: {error}"),
-                (None, None) => println!("no answer"),
+                (Some(text), _) => outln!("{}", text.trim_end()),
+                (None, Some(error)) => outln!("no answer: {error}"),
+                (None, None) => outln!("no answer"),
             }
         }
-        println!(
+        outln!(
             "\nverdict: {}{}",
             record.state,
             if record.counts_as_failure { " (counts as failure: the VLM alarm)" } else { "" }

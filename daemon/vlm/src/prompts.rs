@@ -7,62 +7,7 @@
 //! The placeholders `{DESCRIPTION}`, `{TIME_LIMIT}` and `{TIME}` are filled from the episode;
 //! `{CHOICE: [ok, failure]}` is part of the prompt and stays as written.
 
-use serde::{Deserialize, Serialize};
-
-/// Which prompt template to ask the model with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PromptVariant {
-    /// The paper's main prompt: the video I_0, I_{nu k}, ..., I_t.
-    VideoQa,
-    /// The baseline: only the newest frame I_t.
-    ImageQa,
-    /// Video QA plus a video of a successful rollout of the same task.
-    VideoQaSuccessVideo,
-    /// Video QA plus images of the scene at the end of successful rollouts.
-    VideoQaGoalImages,
-}
-
-impl PromptVariant {
-    /// Every variant, in the paper's order.
-    pub const ALL: [PromptVariant; 4] = [
-        PromptVariant::VideoQa,
-        PromptVariant::ImageQa,
-        PromptVariant::VideoQaSuccessVideo,
-        PromptVariant::VideoQaGoalImages,
-    ];
-
-    /// The name used in configuration files and recordings.
-    pub fn name(self) -> &'static str {
-        match self {
-            PromptVariant::VideoQa => "video_qa",
-            PromptVariant::ImageQa => "image_qa",
-            PromptVariant::VideoQaSuccessVideo => "video_qa_success_video",
-            PromptVariant::VideoQaGoalImages => "video_qa_goal_images",
-        }
-    }
-
-    /// Whether the query attaches the whole video (false: only the newest frame).
-    pub fn sends_video(self) -> bool {
-        !matches!(self, PromptVariant::ImageQa)
-    }
-
-    /// Whether the query needs a reference video of a successful rollout.
-    pub fn needs_success_video(self) -> bool {
-        matches!(self, PromptVariant::VideoQaSuccessVideo)
-    }
-
-    /// Whether the query needs reference images of successfully completed tasks.
-    pub fn needs_goal_images(self) -> bool {
-        matches!(self, PromptVariant::VideoQaGoalImages)
-    }
-}
-
-impl std::fmt::Display for PromptVariant {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+use sentinel_core::vlm::{Assessment, PromptVariant};
 
 const VIDEO_QA_ROLE: &str = "You are the runtime monitor for an autonomous mobile manipulator robot capable of solving \
 common household tasks. A camera system captures a series of image frames (i.e., a video) of the robot executing its \
@@ -185,16 +130,6 @@ pub fn render(variant: PromptVariant, description: &str, time_limit_s: f64, time
         .replace("{TIME_LIMIT}", &format_seconds(time_limit_s))
         .replace("{TIME}", &format_seconds(time_s))
         .replace("{DESCRIPTION}", description)
-}
-
-/// The model's overall classification of the episode so far.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Assessment {
-    /// The robot is in progress (or done).
-    Ok,
-    /// The robot is failing at the task.
-    Failure,
 }
 
 /// The assessment in a model's answer, or `None` when the answer has no readable

@@ -9,7 +9,7 @@ use sentinel_core::score::{Detector, EpisodeScorer};
 use serde_json::{Map, Value, json};
 
 use crate::settings::StacArgs;
-use crate::table::{Table, num};
+use sentinel_core::table::{Table, number};
 
 /// Flags of `sentinel score`.
 #[derive(Debug, clap::Args)]
@@ -103,7 +103,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
     );
     let defaults = if setup.task.is_none() { "no task preset, built-in defaults: " } else { "" };
     outln!("settings: {defaults}{}\n", setup.describe());
-    let mut t = Table::new([
+    let mut t = Table::numeric([
         "query",
         "step",
         "time_s",
@@ -115,7 +115,8 @@ pub fn run(args: Args) -> Result<ExitCode> {
         "eta_kl_rev",
         "gamma",
         "bw",
-    ]);
+    ])
+    .without_header_rule();
     let [mmd, klf, klr] = Detector::STAC;
     let columns: Vec<Vec<String>> = [
         &scores.values[&mmd],
@@ -133,16 +134,16 @@ pub fn run(args: Args) -> Result<ExitCode> {
     for q in 0..scores.queries {
         let mut row = vec![q.to_string(), (q * meta.k).to_string(), format!("{:.1}", meta.query_seconds(q))];
         row.extend(columns.iter().map(|c| c[q].clone()));
-        t.row(row);
+        t.row(row)?;
     }
     out!("{}", t.render());
     outln!("\nterminal cumulative scores:");
-    let mut t = Table::new(["detector", "score"]);
+    let mut t = Table::numeric(["detector", "score"]).without_header_rule();
     let terminal: Vec<(String, Option<f64>)> =
         scores.scores.keys().map(|d| (d.to_string(), scores.terminal(d))).collect();
     let cells = column(terminal.iter().map(|(_, v)| v.unwrap_or(f64::NAN)));
     for ((name, v), cell) in terminal.iter().zip(cells) {
-        t.row(vec![name.clone(), if v.is_some() { cell } else { num(None) }]);
+        t.row(vec![name.clone(), if v.is_some() { cell } else { number(None) }])?;
     }
     out!("{}", t.render());
     Ok(ExitCode::SUCCESS)
@@ -157,7 +158,7 @@ fn column(values: impl Iterator<Item = f64> + Clone) -> Vec<String> {
         .map(|x| match x {
             0.0 => "0".into(),
             x if x.is_nan() => "nan".into(),
-            x if x.is_infinite() => num(Some(x)),
+            x if x.is_infinite() => number(Some(x)),
             x if fixed => format!("{x:.4}"),
             x => format!("{x:.3e}"),
         })

@@ -1,6 +1,8 @@
-//! `sentinel-vlm EPISODE --at SECONDS` against a local server speaking (and checking) the
+//! `sentinel vlm EPISODE --at SECONDS` against a local server speaking (and checking) the
 //! OpenAI Chat Completions format.
 
+// The VLM crate's local provider server (its tests' one allowed double: a paid cloud API).
+#[path = "../../daemon/vlm/tests/mock/mod.rs"]
 mod mock;
 
 use std::process::Command;
@@ -8,6 +10,13 @@ use std::process::Command;
 use mock::{Api, Expect, MockServer, Reply, answer, red_blue_frame};
 use sentinel_core::episode::{Episode, EpisodeMeta, Frames};
 use sentinel_vlm::{VlmQueryRecord, VlmState};
+
+/// `sentinel vlm`, ready for its arguments.
+fn sentinel_vlm() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_sentinel"));
+    cmd.arg("vlm");
+    cmd
+}
 
 const MODEL: &str = "llava-test";
 
@@ -56,13 +65,7 @@ fn asks_about_a_recorded_episode_and_prints_answer_and_verdict() {
     recorded_episode(&episode);
     let config = config(&server, tmp.path());
     let run = |extra: &[&str]| {
-        let out = Command::new(env!("CARGO_BIN_EXE_sentinel-vlm"))
-            .arg(&episode)
-            .arg("--config")
-            .arg(&config)
-            .args(extra)
-            .output()
-            .unwrap();
+        let out = sentinel_vlm().arg(&episode).arg("--config").arg(&config).args(extra).output().unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         String::from_utf8(out.stdout).unwrap()
     };
@@ -91,12 +94,7 @@ fn refuses_an_episode_without_frames_naming_it() {
     Episode { meta, batch: 2, queries: 1, actions: vec![0.0; 8], executed: None, scalars: None, frames: None }
         .save_atomic(&dir)
         .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_sentinel-vlm"))
-        .arg(&dir)
-        .arg("--config")
-        .arg(config(&server, tmp.path()))
-        .output()
-        .unwrap();
+    let out = sentinel_vlm().arg(&dir).arg("--config").arg(config(&server, tmp.path())).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no frames") && err.contains("no-frames"), "{err}");
@@ -109,7 +107,7 @@ fn a_missing_default_config_is_named_with_the_way_out() {
     let episode = tmp.path().join("ep");
     recorded_episode(&episode);
     // No --config, run where there is no config/vlm.toml.
-    let out = Command::new(env!("CARGO_BIN_EXE_sentinel-vlm")).arg(&episode).current_dir(tmp.path()).output().unwrap();
+    let out = sentinel_vlm().arg(&episode).current_dir(tmp.path()).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("config/vlm.toml") && err.contains("--config FILE"), "{err}");

@@ -1,11 +1,11 @@
-//! Finding episodes under the paths given, and scoring many of them with a progress bar.
+//! Finding episodes under the paths given, and scoring many of them in parallel with a progress bar.
 //! A bad episode is listed with its error; the others are still processed.
 
 use std::path::{Path, PathBuf};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use sentinel_core::episode::{ACTIONS_FILE, Episode, EpisodeMeta, META_FILE};
-use sentinel_core::score::{EpisodeScorer, EpisodeScores};
+use sentinel_core::score::{EpisodeScores, score_many};
 
 use crate::settings::Setup;
 
@@ -107,39 +107,57 @@ pub fn progress(n: usize, what: &str) -> ProgressBar {
     bar
 }
 
-/// Loads and scores every episode; `keep` decides from the metadata whether an episode is
-/// wanted (`Err(reason)`: skipped, with the reason counted by the caller).
+/// What became of one episode path.
+enum Outcome {
+    Scored(Box<Scored>),
+    Skipped(String),
+    Failed(String),
+}
+
+/// Loads and scores every episode, in parallel on rayon's pool (`RAYON_NUM_THREADS`; the
+/// scores do not depend on the number of threads), results in the order of `paths`; `keep`
+/// decides from the metadata whether an episode is wanted (`Err(reason)`: skipped, with the
+/// reason counted by the caller).
 pub fn score_all(
     paths: &[PathBuf],
     setup: &Setup,
     what: &str,
-    mut keep: impl FnMut(&EpisodeMeta) -> Result<(), String>,
+    keep: impl Fn(&EpisodeMeta) -> Result<(), String> + Sync,
 ) -> (Vec<Scored>, Vec<Failure>, Vec<(PathBuf, String)>) {
     let bar = progress(paths.len(), what);
-    let mut scorer = EpisodeScorer::new();
     let options = setup.options();
-    let (mut scored, mut failures, mut skipped) = (Vec::new(), Vec::new(), Vec::new());
-    for path in paths {
-        bar.set_message(path.display().to_string());
-        let result = Episode::load(path).map_err(|e| e.to_string()).and_then(|ep| {
+    let outcomes = score_many(
+        paths,
+        |scorer, path| {
+            let ep = match Episode::load(path) {
+                Ok(ep) => ep,
+                Err(e) => return Outcome::Failed(e.to_string()),
+            };
             if let Err(reason) = keep(&ep.meta) {
-                return Ok(Err(reason));
+                return Outcome::Skipped(reason);
             }
             if ep.queries == 0 {
-                return Ok(Err("no queries (ended before its first check)".into()));
+                return Outcome::Skipped("no queries (ended before its first check)".into());
             }
-            setup.check_episode(&ep.meta).map_err(|e| e.to_string())?;
-            let scores = scorer.score(&ep, &options).map_err(|e| e.to_string())?;
-            Ok(Ok(Scored { path: path.clone(), meta: ep.meta, scores }))
-        });
-        match result {
-            Ok(Ok(s)) => scored.push(s),
-            Ok(Err(reason)) => skipped.push((path.clone(), reason)),
-            Err(error) => failures.push(Failure { path: path.clone(), error }),
-        }
-        bar.inc(1);
-    }
+            if let Err(e) = setup.check_episode(&ep.meta) {
+                return Outcome::Failed(e.to_string());
+            }
+            match scorer.score(&ep, &options) {
+                Ok(scores) => Outcome::Scored(Box::new(Scored { path: path.clone(), meta: ep.meta, scores })),
+                Err(e) => Outcome::Failed(e.to_string()),
+            }
+        },
+        |_| bar.inc(1),
+    );
     bar.finish_and_clear();
+    let (mut scored, mut failures, mut skipped) = (Vec::new(), Vec::new(), Vec::new());
+    for (path, outcome) in paths.iter().zip(outcomes) {
+        match outcome {
+            Outcome::Scored(s) => scored.push(*s),
+            Outcome::Skipped(reason) => skipped.push((path.clone(), reason)),
+            Outcome::Failed(error) => failures.push(Failure { path: path.clone(), error }),
+        }
+    }
     (scored, failures, skipped)
 }
 

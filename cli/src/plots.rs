@@ -9,7 +9,7 @@ use plotters::prelude::*;
 use sentinel_core::calibration::CalibrationFile;
 
 use crate::batch::Scored;
-use crate::evaluate::DetectorResult;
+use crate::detection::DetectorResult;
 
 /// Output format of the plots.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -110,7 +110,15 @@ where
             }
         }
     }
-    if thr.is_finite() {
+    if let (Some(band), Some(first)) = (calibration.bands.get(&result.detector.to_string()), scored.first()) {
+        let queries = scored.iter().map(|s| s.scores.queries).max().unwrap_or(0).max(band.mean.len());
+        let pts: Vec<(f64, f64)> = (0..queries).map(|q| (first.meta.query_seconds(q), band.at(q).min(y_max))).collect();
+        chart
+            .draw_series(LineSeries::new(pts, BLACK.stroke_width(2)))
+            .map_err(err)?
+            .label(format!("band threshold (width {:.2})", band.width))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+    } else if thr.is_finite() {
         let dashes = (0..60).map(|i| {
             let (a, b) = (t_max * i as f64 / 60.0, t_max * (i as f64 + 0.5) / 60.0);
             PathElement::new([(a, thr), (b, thr)], BLACK.stroke_width(2))

@@ -1,18 +1,19 @@
 //! `sentinel calibrate EPISODES... --out FILE`: thresholds from the successful episodes, written
 //! atomically as a self-checking `sentinel.calibration.v2` file; nothing is written when a
 //! threshold would be infinite (too few episodes) or an alarm detector cannot be calibrated.
+//! `--threshold band` calibrates a per-query band per detector instead of one number.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Result, bail};
-use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule};
+use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, QuantileRule, ThresholdBand, ThresholdKind};
 use sentinel_core::score::Detector;
 
 use crate::batch;
 use crate::settings::StacArgs;
-use crate::table::{Table, num};
+use sentinel_core::table::{Table, number};
 
 /// Flags of `sentinel calibrate`.
 #[derive(Debug, clap::Args)]
@@ -27,6 +28,10 @@ pub struct Args {
     /// reference: numpy's linear quantile at 1-delta, alarm on >= (the authors' code).
     #[arg(long, default_value = "conformal", value_parser = parse_rule)]
     pub quantile: QuantileRule,
+    /// constant: one threshold on the cumulative score; band: a per-query threshold curve with
+    /// the same false-alarm guarantee over the whole episode (conformal only; docs/offline-tools.md).
+    #[arg(long, default_value = "constant", value_parser = parse_kind)]
+    pub threshold: ThresholdKind,
     /// Where to write the calibration file (TOML).
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
@@ -41,9 +46,16 @@ fn parse_rule(s: &str) -> Result<QuantileRule, String> {
     s.parse().map_err(|e: sentinel_core::calibration::CalibrationError| e.to_string())
 }
 
+fn parse_kind(s: &str) -> Result<ThresholdKind, String> {
+    s.parse().map_err(|e: sentinel_core::calibration::CalibrationError| e.to_string())
+}
+
 pub fn run(args: Args) -> Result<ExitCode> {
     if !(args.delta > 0.0 && args.delta < 1.0) {
         bail!("--delta {} is not in (0, 1)", args.delta);
+    }
+    if args.threshold == ThresholdKind::Band && args.quantile != QuantileRule::Conformal {
+        bail!("--threshold band is conformal only: drop --quantile {}", args.quantile);
     }
     let setup = args.stac.resolve()?;
     let (paths, mut failures) = batch::discover(&args.episodes);
@@ -104,23 +116,40 @@ pub fn run(args: Args) -> Result<ExitCode> {
 
     let m = scored.len();
     let mut thresholds = BTreeMap::new();
-    let mut table = Table::new(["detector", "episodes", "min", "median", "max", "threshold"]);
+    let mut bands = BTreeMap::new();
+    let mut table = Table::numeric(["detector", "episodes", "min", "median", "max", "threshold"]).without_header_rule();
     let mut too_few = None;
     for d in &detectors {
         let terminal: Vec<f64> = scored.iter().map(|s| s.scores.terminal(d).unwrap_or(0.0)).collect();
-        let t = args.quantile.threshold(&terminal, args.delta)?;
-        too_few = too_few.or(t.too_few_episodes());
         let mut sorted = terminal.clone();
         sorted.sort_by(f64::total_cmp);
+        let shown = match args.threshold {
+            ThresholdKind::Constant => {
+                let t = args.quantile.threshold(&terminal, args.delta)?;
+                too_few = too_few.or(t.too_few_episodes());
+                thresholds.insert(d.to_string(), t.value);
+                number(Some(t.value))
+            }
+            ThresholdKind::Band => {
+                let trajectories: Vec<&[f64]> =
+                    scored.iter().map(|s| s.scores.scores.get(d).map_or(&[][..], Vec::as_slice)).collect();
+                let band = ThresholdBand::fit(&trajectories, args.delta)?;
+                let top = (0..band.mean.len()).map(|q| band.at(q)).fold(f64::NEG_INFINITY, f64::max);
+                let shown =
+                    format!("band {} .. {} (width {:.3})", number(Some(band.at(0))), number(Some(top)), band.width);
+                thresholds.insert(d.to_string(), top.max(0.0));
+                bands.insert(d.to_string(), band);
+                shown
+            }
+        };
         table.row(vec![
             d.to_string(),
             m.to_string(),
-            num(sorted.first().copied()),
-            num(Some(sentinel_core::calibration::reference_quantile(&sorted, 0.5))),
-            num(sorted.last().copied()),
-            num(Some(t.value)),
-        ]);
-        thresholds.insert(d.to_string(), t.value);
+            number(sorted.first().copied()),
+            number(Some(sentinel_core::calibration::reference_quantile(&sorted, 0.5))),
+            number(sorted.last().copied()),
+            shown,
+        ])?;
     }
 
     let file = CalibrationFile {
@@ -133,6 +162,8 @@ pub fn run(args: Args) -> Result<ExitCode> {
         seed: setup.samples.map(|_| setup.seed),
         stac: setup.stac.clone(),
         thresholds,
+        threshold: args.threshold,
+        bands,
     };
     if let Some(missing) =
         file.stac.alarm.iter().find(|d| *d != sentinel_core::task::VLM_ALARM && !file.thresholds.contains_key(*d))
@@ -152,6 +183,13 @@ pub fn run(args: Args) -> Result<ExitCode> {
     file.save(&args.out)?;
 
     let rule = match args.quantile {
+        QuantileRule::Conformal if args.threshold == ThresholdKind::Band => format!(
+            "band: mean + width x deviation per query, fitted on {} and calibrated (conformal rank {} of {}) \
+             on the others, alarm when score > band",
+            m.div_ceil(2),
+            sentinel_core::calibration::conformal_rank(m / 2, args.delta),
+            m / 2
+        ),
         QuantileRule::Conformal => format!(
             "conformal rank ceil((M+1)(1-delta)) = {} of M = {m}, alarm when score > threshold",
             sentinel_core::calibration::conformal_rank(m, args.delta)
