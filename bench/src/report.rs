@@ -2,6 +2,7 @@
 
 use std::fmt::Write as _;
 
+use sentinel_core::table::{Align, Table};
 use serde::{Deserialize, Serialize};
 
 use crate::stats::Percentiles;
@@ -134,53 +135,45 @@ pub fn table(runs: &[Run]) -> String {
         "p99",
         "cpu %",
     ];
-    let mut rows: Vec<Vec<String>> = vec![header.iter().map(|s| s.to_string()).collect()];
+    // Names and settings left-aligned, figures right-aligned.
+    let mut table =
+        Table::new(header.iter().enumerate().map(|(c, h)| (*h, if c < 4 { Align::Left } else { Align::Right })));
     for r in runs {
         let [a50, a99, a999, amax] = quad(&r.rtt_us);
         let [f50, f99, f999, fmax] = quad(&r.floor_us);
         let [d50, d99, d999, _] = quad(&r.added_us);
         let [c50, c99, _, _] = quad(&r.daemon_compute_us);
         let [i50, i99, _, _] = quad(&r.in_process_us);
-        rows.push(vec![
-            r.config.clone(),
-            r.client.clone(),
-            r.wake.clone(),
-            vlm_cell(r.vlm).into(),
-            r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
-            r.clients.to_string(),
-            r.episodes_per_client.to_string(),
-            r.queries.to_string(),
-            a50,
-            a99,
-            a999,
-            amax,
-            f50,
-            f99,
-            f999,
-            fmax,
-            d50,
-            d99,
-            d999,
-            c50,
-            c99,
-            i50,
-            i99,
-            cell(r.daemon_cpu_percent),
-        ]);
+        table
+            .row([
+                r.config.clone(),
+                r.client.clone(),
+                r.wake.clone(),
+                vlm_cell(r.vlm).into(),
+                r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
+                r.clients.to_string(),
+                r.episodes_per_client.to_string(),
+                r.queries.to_string(),
+                a50,
+                a99,
+                a999,
+                amax,
+                f50,
+                f99,
+                f999,
+                fmax,
+                d50,
+                d99,
+                d999,
+                c50,
+                c99,
+                i50,
+                i99,
+                cell(r.daemon_cpu_percent),
+            ])
+            .expect("one cell per column");
     }
-    let widths: Vec<usize> = (0..header.len()).map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0)).collect();
-    let mut out = String::new();
-    for (i, row) in rows.iter().enumerate() {
-        let line: Vec<String> = row
-            .iter()
-            .enumerate()
-            .map(|(c, v)| if c < 4 { format!("{v:<w$}", w = widths[c]) } else { format!("{v:>w$}", w = widths[c]) })
-            .collect();
-        let _ = writeln!(out, "{}", line.join("  ").trim_end());
-        if i == 0 {
-            let _ = writeln!(out, "{}", "-".repeat(widths.iter().sum::<usize>() + 2 * (widths.len() - 1)));
-        }
-    }
+    let mut out = table.render();
     for r in runs.iter().filter(|r| r.note.is_some()) {
         let _ = writeln!(out, "note ({} {} {}): {}", r.config, r.client, r.clients, r.note.as_deref().unwrap_or(""));
     }

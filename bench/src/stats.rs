@@ -15,13 +15,7 @@ pub struct Percentiles {
     pub max: f64,
 }
 
-/// The nearest-rank `q`-quantile (`0 < q <= 1`) of an ascending sorted, non-empty sample:
-/// the smallest value with at least a fraction `q` of the sample at or below it.
-pub fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
-    let n = sorted.len();
-    let rank = ((q * n as f64).ceil() as usize).clamp(1, n);
-    sorted[rank - 1]
-}
+use sentinel_core::quantile::nearest_rank;
 
 impl Percentiles {
     /// The summary of `values` (any order); `None` for an empty sample.

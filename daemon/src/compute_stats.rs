@@ -44,9 +44,9 @@ impl ComputeHistory {
         if n == 0 {
             return [f64::NAN; 4];
         }
-        let mut sorted = self.ring[..n].to_vec();
-        sorted.sort_by(f32::total_cmp);
-        let rank = |q: f64| sorted[((q * n as f64).ceil() as usize).clamp(1, n) - 1] as f64;
+        let mut sorted: Vec<f64> = self.ring[..n].iter().map(|&us| f64::from(us)).collect();
+        sorted.sort_by(f64::total_cmp);
+        let rank = |q: f64| sentinel_core::quantile::nearest_rank(&sorted, q);
         [rank(0.5), rank(0.99), rank(0.999), self.max_us]
     }
 }

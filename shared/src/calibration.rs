@@ -32,6 +32,7 @@ use serde::{Deserialize, Serialize};
 use crate::score::Detector;
 use crate::task::TaskStac;
 
+pub use crate::quantile::reference_quantile;
 pub use band::ThresholdBand;
 
 /// The `format` string of calibration files.
@@ -212,24 +213,6 @@ pub fn conformal_threshold(scores: &[f64], delta: f64) -> Threshold {
         sorted[rank - 1]
     };
     Threshold { value, rank: Some(rank), episodes: scores.len(), delta }
-}
-
-/// numpy's `np.quantile(scores, q)` with its default `method="linear"`.
-pub fn reference_quantile(scores: &[f64], q: f64) -> f64 {
-    let mut sorted = scores.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let n = sorted.len();
-    let virtual_index = (n as f64 - 1.0) * q;
-    let lo = (virtual_index.floor() as usize).min(n - 1);
-    let hi = (lo + 1).min(n - 1);
-    let t = virtual_index - lo as f64;
-    let (a, b) = (sorted[lo], sorted[hi]);
-    if a == b {
-        return a;
-    }
-    // numpy's _lerp: from the nearer end, for accuracy.
-    let diff = b - a;
-    if t >= 0.5 { b - diff * (1.0 - t) } else { a + diff * t }
 }
 
 /// A calibration file (TOML) written by `sentinel calibrate`, without its `[end]` table (which

@@ -7,6 +7,7 @@
 //! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
 //! - [`calibration`]: conformal and reference thresholds from successful rollouts.
 //! - [`metrics`]: episode-level detection metrics.
+//! - [`quantile`]: linear (numpy) and nearest-rank quantiles.
 //! - [`task`]: per-task settings (horizons, mask, STAC rules) as TOML data.
 //! - [`table`]: plain-text tables the tools print.
 //! - [`vlm`]: the VLM monitor's answers as recorded (`vlm.json`) and sent to clients.
@@ -16,6 +17,7 @@ pub mod baselines;
 pub mod calibration;
 pub mod episode;
 pub mod metrics;
+pub mod quantile;
 pub mod score;
 pub mod stac;
 pub mod table;

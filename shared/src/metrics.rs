@@ -80,8 +80,8 @@ impl DetectionMetrics {
         m.balanced_accuracy = m.tpr.zip(m.tnr).map(|(a, b)| (a + b) / 2.0);
         if !times.is_empty() {
             m.detection_time_s = Some(times.iter().sum::<f64>() / times.len() as f64);
-            m.detection_time_median_s = Some(crate::calibration::reference_quantile(&times, 0.5));
-            m.detection_time_p90_s = Some(crate::calibration::reference_quantile(&times, 0.9));
+            m.detection_time_median_s = Some(crate::quantile::reference_quantile(&times, 0.5));
+            m.detection_time_p90_s = Some(crate::quantile::reference_quantile(&times, 0.9));
         }
         m
     }

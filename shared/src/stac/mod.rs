@@ -12,7 +12,8 @@
 //!    Lanczos on the smaller of the covariance and the Gram);
 //! 4. sums the kernels with a vectorised `exp` (MMD) and a log-sum-exp (KDE KL).
 //!
-//! The formulas are those of `method-facts.md`: biased MMD^2 with diagonals, forward KL
+//! The formulas are the paper's (docs/sentineld.md, "Task settings: presets and kernel scales",
+//! states them; tests/python/reference.py computes them in NumPy): biased MMD^2 with diagonals, forward KL
 //! `mean_y[log p(y) - log q(y)]` and reverse KL `mean_x[log q(x) - log p(x)]` with `p` the
 //! KDE fitted on curr and `q` the KDE fitted on prev (resubstitution).
 

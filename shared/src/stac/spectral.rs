@@ -169,6 +169,24 @@ mod tests {
     }
 
     #[test]
+    fn agrees_with_nalgebras_dense_eigendecomposition() {
+        // Sample covariances Z^T Z / (n - 1) of seeded data (the max_eig rule's matrix), with a
+        // clustered and a spread spectrum: Lanczos' top eigenvalue against nalgebra's
+        // SymmetricEigen (an independent, allocating dense solver).
+        use rand::{RngExt, SeedableRng};
+        for (seed, n, d, spread) in [(1u64, 64, 12, 1.0), (2, 40, 30, 5.0), (3, 200, 72, 0.2)] {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let scale: Vec<f64> = (0..d).map(|j| 1.0 + spread * j as f64 / d as f64).collect();
+            let z = nalgebra::DMatrix::<f64>::from_fn(n, d, |_, j| (rng.random::<f64>() - 0.5) * scale[j]);
+            let cov = z.transpose() * &z / (n as f64 - 1.0);
+            let want = nalgebra::SymmetricEigen::new(cov.clone()).eigenvalues.max();
+            let dense = Dense { n: d, m: (0..d * d).map(|i| cov[(i / d, i % d)]).collect() };
+            let got = lambda_max(&dense, &mut LanczosBuffers::new(d));
+            assert!((got - want).abs() <= 1e-9 * want, "seed {seed}: Lanczos {got}, nalgebra {want}");
+        }
+    }
+
+    #[test]
     fn tridiagonal_bisection() {
         // [[2, 1], [1, 2]] has eigenvalues 1 and 3.
         assert!((tridiagonal_max_eigenvalue(&[2.0, 2.0], &[1.0]) - 3.0).abs() < 1e-12);
