@@ -174,6 +174,19 @@ impl NativeEpisode {
             }
         }
     }
+
+    /// Ends `loan` (its views are invalidated) and hands over its request, if it was made for
+    /// this episode.
+    fn take_loan(&self, py: Python<'_>, loan: &Bound<'_, Loan>) -> PyResult<CheckBuffer> {
+        let loan = loan.get();
+        if loan.episode_id != self.id {
+            return Err(invalid(format!(
+                "the loan was made for episode {:#x}, not this episode {:#x}",
+                loan.episode_id, self.id
+            )));
+        }
+        loan.take(py)
+    }
 }
 
 /// Check requests one connection may hold loaned at once (the daemon's `max_loaned_requests`).
@@ -200,14 +213,7 @@ impl NativeEpisode {
     /// Sends the loaned request (ending the loan: its views are invalidated first) and waits for
     /// the verdict with the GIL released.
     fn check<'py>(&self, py: Python<'py>, loan: &Bound<'py, Loan>) -> PyResult<Bound<'py, PyDict>> {
-        let loan = loan.get();
-        if loan.episode_id != self.id {
-            return Err(invalid(format!(
-                "the loan was made for episode {:#x}, not this episode {:#x}",
-                loan.episode_id, self.id
-            )));
-        }
-        let buffer = loan.take(py)?;
+        let buffer = self.take_loan(py, loan)?;
         let verdict = py.detach(|| lock(&self.inner).check(buffer)).map_err(client_error)?;
         verdict_dict(py, &verdict)
     }
@@ -216,14 +222,7 @@ impl NativeEpisode {
     /// previous submitted query's verdict, if it was not collected, is waited for first and
     /// returned (GIL released).
     fn submit<'py>(&self, py: Python<'py>, loan: &Bound<'py, Loan>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let loan = loan.get();
-        if loan.episode_id != self.id {
-            return Err(invalid(format!(
-                "the loan was made for episode {:#x}, not this episode {:#x}",
-                loan.episode_id, self.id
-            )));
-        }
-        let buffer = loan.take(py)?;
+        let buffer = self.take_loan(py, loan)?;
         let previous = py.detach(|| lock(&self.inner).submit(buffer)).map_err(client_error)?;
         previous.map(|v| verdict_dict(py, &v)).transpose()
     }

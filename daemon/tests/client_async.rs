@@ -9,7 +9,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{DaemonProcess, test_batch, wait_until};
+use common::{DaemonProcess, Stopped, test_batch, wait_until};
 use sentinel_client::{ClientError, ConnectOptions, Episode, EpisodeSpec, Monitor, Verdict};
 use sentinel_core::calibration::CalibrationFile;
 use sentinel_core::wire::ErrorCode;
@@ -48,22 +48,6 @@ fn bits(v: &Verdict) -> Vec<u64> {
 
 fn begin(monitor: &Monitor) -> Episode {
     monitor.begin(EpisodeSpec::new(TASK, H, K, B, A)).expect("begins")
-}
-
-/// Stops the daemon (SIGSTOP) while it lives; continues it when dropped, even on a panic.
-struct Stopped<'a>(&'a DaemonProcess);
-
-impl<'a> Stopped<'a> {
-    fn new(daemon: &'a DaemonProcess) -> Self {
-        daemon.signal(libc::SIGSTOP);
-        Stopped(daemon)
-    }
-}
-
-impl Drop for Stopped<'_> {
-    fn drop(&mut self) {
-        self.0.signal(libc::SIGCONT);
-    }
 }
 
 #[test]

@@ -58,22 +58,6 @@ fn same(a: &Verdict, b: &Verdict) {
     assert_eq!(a.compute_us, b.compute_us);
 }
 
-/// Stops the daemon (SIGSTOP) while it lives; continues it when dropped, even on a panic.
-struct Stopped<'a>(&'a DaemonProcess);
-
-impl<'a> Stopped<'a> {
-    fn new(daemon: &'a DaemonProcess) -> Self {
-        daemon.signal(libc::SIGSTOP);
-        Stopped(daemon)
-    }
-}
-
-impl Drop for Stopped<'_> {
-    fn drop(&mut self) {
-        self.0.signal(libc::SIGCONT);
-    }
-}
-
 #[test]
 fn a_resent_query_gets_its_verdict_again_and_the_episode_goes_on() {
     let daemon = DaemonProcess::start_serving("resend", "");

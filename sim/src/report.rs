@@ -148,11 +148,16 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
         detector_table(json, cal)
     );
     println!("* the task's alarm; episodes scored: {}; \"-\": undefined (no positives or no negatives)", scored.len());
-    if let Some(t) = band_table(json) {
-        println!(
+    match band_table(json) {
+        Some(t) => println!(
             "\nconstant vs band threshold (the band fitted on the same calibration episodes, offline; \
              FPR = false alarms on successful episodes)\n{t}"
-        );
+        ),
+        None => println!(
+            "band threshold not fitted: {} calibration episodes are too few at delta = {} (a band takes its \
+             conformal rank among half of them; see docs/offline-tools.md)",
+            cal.episodes, cal.delta
+        ),
     }
     let a = &json["live_vs_offline"];
     println!(

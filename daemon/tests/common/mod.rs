@@ -126,6 +126,23 @@ impl Drop for DaemonProcess {
     }
 }
 
+/// Stops the daemon (SIGSTOP) while it lives; continues it when dropped, even on a panic.
+pub struct Stopped<'a>(&'a DaemonProcess);
+
+impl<'a> Stopped<'a> {
+    /// SIGSTOPs `daemon`.
+    pub fn new(daemon: &'a DaemonProcess) -> Self {
+        daemon.signal(libc::SIGSTOP);
+        Stopped(daemon)
+    }
+}
+
+impl Drop for Stopped<'_> {
+    fn drop(&mut self) {
+        self.0.signal(libc::SIGCONT);
+    }
+}
+
 /// Waits until `f` holds (polling), panicking with `what` after `timeout`.
 pub fn wait_until(timeout: Duration, what: &str, mut f: impl FnMut() -> bool) {
     let deadline = Instant::now() + timeout;
