@@ -134,7 +134,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 let trajectories: Vec<&[f64]> =
                     scored.iter().map(|s| s.scores.scores.get(d).map_or(&[][..], Vec::as_slice)).collect();
                 let band = ThresholdBand::fit(&trajectories, args.delta)?;
-                let top = (0..band.mean.len()).map(|q| band.at(q)).fold(f64::NEG_INFINITY, f64::max);
+                let top = band.max();
                 let shown =
                     format!("band {} .. {} (width {:.3})", number(Some(band.at(0))), number(Some(top)), band.width);
                 thresholds.insert(d.to_string(), top.max(0.0));

@@ -17,7 +17,7 @@ use sentinel_core::score::Detector;
 use sentinel_core::stac::OverlapGeometry;
 use sentinel_core::wire::{
     CheckHeader, ControlRequest, ControlResponse, MAX_DETECTORS, PROTOCOL_VERSION, Verdict, check_flags, control_flags,
-    decode_text, detector, encode_text, error_code, op, success_label,
+    decode_text, encode_text, error_code, op, success_label,
 };
 
 use crate::catalog::TaskCatalog;
@@ -594,11 +594,7 @@ impl Daemon {
             );
             encode_text(&mut response.message, &format!("uncalibrated: {problem}"));
         }
-        let slot_names: Vec<Option<String>> = detector::FIXED_NAMES
-            .iter()
-            .map(|n| Some((*n).to_owned()))
-            .chain(scalars.iter().map(|n| Some(format!("scalar_{n}"))))
-            .collect();
+        let slot_names = Detector::slot_names(&scalars);
         let vlm_episode = self.episodes.get(&id).and_then(|e| e.vlm.as_ref()).map(|v| v.episode.clone());
         self.metrics.episode_begun(id, &task, &slot_names, &thresholds, vlm_episode);
         self.alarms.begun(id, &task, slot_names, uncalibrated);

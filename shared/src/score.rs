@@ -44,6 +44,16 @@ impl Detector {
     /// wire format's, [`crate::wire::detector::FIXED_NAMES`]).
     pub const FIXED_NAMES: [&'static str; 5] = crate::wire::detector::FIXED_NAMES;
 
+    /// Each verdict slot's detector name for an episode sending `scalars` (the inverse of
+    /// [`Detector::slot`]): the fixed detectors, then `scalar_<name>` per scalar.
+    pub fn slot_names(scalars: &[String]) -> Vec<Option<String>> {
+        Self::FIXED_NAMES
+            .iter()
+            .map(|n| Some((*n).to_owned()))
+            .chain(scalars.iter().map(|n| Some(format!("scalar_{n}"))))
+            .collect()
+    }
+
     /// This detector's slot in a verdict's arrays (docs/wire.md): the fixed detectors first,
     /// then the episode's scalars from [`crate::wire::detector::SCALAR_BASE`] in the order
     /// given at BEGIN; `None` for a scalar the episode does not send.
@@ -410,6 +420,11 @@ mod tests {
         let ddpm: Detector = "scalar_ddpm_loss".parse().unwrap();
         assert_eq!(ddpm.slot(&scalars), Some(crate::wire::detector::SCALAR_BASE + 1));
         assert_eq!(ddpm.slot(&scalars[..1]), None);
+        let names = Detector::slot_names(&scalars);
+        for (slot, name) in names.iter().enumerate() {
+            let name = name.as_deref().unwrap();
+            assert_eq!(name.parse::<Detector>().unwrap().slot(&scalars), Some(slot), "{name}");
+        }
     }
     use crate::episode::EpisodeMeta;
 

@@ -105,7 +105,7 @@ pub fn calibrate_band(episodes: &[ScoredEpisode], delta: f64, stac: &TaskStac) -
             Err(CalibrationError::TooFewForBand { .. } | CalibrationError::NoEpisodes) => return Ok(None),
             Err(e) => return Err(e.into()),
         };
-        *threshold = (0..band.mean.len()).map(|q| band.at(q)).fold(0.0, f64::max);
+        *threshold = band.max().max(0.0);
         bands.insert(name.clone(), band);
     }
     cal.threshold = ThresholdKind::Band;

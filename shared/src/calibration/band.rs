@@ -102,6 +102,11 @@ impl ThresholdBand {
         self.mean[i] + self.width * self.scale[i]
     }
 
+    /// The band's largest threshold (over its queries; it holds its last value after them).
+    pub fn max(&self) -> f64 {
+        (0..self.mean.len()).map(|q| self.at(q)).fold(f64::NEG_INFINITY, f64::max)
+    }
+
     /// Whether `score`, the cumulative score at `query`, raises the alarm (strictly above).
     pub fn alarm(&self, query: usize, score: f64) -> bool {
         score > self.at(query)
