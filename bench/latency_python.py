@@ -7,7 +7,9 @@ Modes (the Rust harness calls the first three; see docs/latency.md):
       prints "ok" if the Python client (package `sentinel`) imports, else a one-line skip note.
   latency_python.py --in-process JOBS.json --out OUT.json
       the authors' way (NumPy + scikit-learn, the method of shared/benches/stac_sklearn.py)
-      timed per query on the harness's batch pools; writes {"<config>": [microseconds, ...]}.
+      and vectorised NumPy float32 (shared/benches/stac_numpy.py), timed per query on the same
+      pairs of the harness's batch pools, interleaved; writes
+      {"sklearn": {"<config>": [microseconds, ...]}, "numpy": {"<config>": [...]}}.
   latency_python.py --client PLAN.json
       one client process of a harness case (the plan format of bench/src/plan.rs): warm-up,
       prints READY, waits for a line on stdin, runs the paced checks, writes the samples JSON.
@@ -57,18 +59,19 @@ def in_process(jobs_path, out_path):
         import numpy as np
         sys.path.insert(0, os.path.join(REPO, "shared", "benches"))
         from stac_sklearn import stac  # the authors' method, reused as is
+        from stac_numpy import stac as stac_numpy  # ten lines of vectorised NumPy float32
     except Exception as e:
         with open(out_path, "w") as f:
             json.dump({"skip": f"NumPy / scikit-learn not importable: {e!r}"}, f)
         return 0
     with open(jobs_path) as f:
         jobs = json.load(f)
-    out = {}
+    out = {"sklearn": {}, "numpy": {}}
     for job in jobs:
         b, h, k, a = job["batch"], job["horizon"], job["exec"], job["action_dim"]
         kept = job["kept"]
         pool = np.fromfile(job["pool"], dtype=np.float32).reshape(POOL_LEN, b, h, a)
-        times = []
+        times, times_numpy = [], []
         budget_end = float("inf")
         first = 0 if job["warmup"] else 1
         for q in range(first, job["queries"] + 1):
@@ -83,9 +86,16 @@ def in_process(jobs_path, out_path):
             y = curr[:, : h - k][:, :, kept].reshape(b, -1)
             stac(x, y, job["gamma"], job["bw"])
             took = (time.perf_counter_ns() - t) / 1e3
+            t = time.perf_counter_ns()
+            x = np.ascontiguousarray(prev[:, k:][:, :, kept].reshape(b, -1))
+            y = np.ascontiguousarray(curr[:, : h - k][:, :, kept].reshape(b, -1))
+            stac_numpy(x, y, str(job["gamma"]), str(job["bw"]))
+            took_numpy = (time.perf_counter_ns() - t) / 1e3
             if q > 0:  # the first one is the warm-up
                 times.append(took)
-        out[job["name"]] = times
+                times_numpy.append(took_numpy)
+        out["sklearn"][job["name"]] = times
+        out["numpy"][job["name"]] = times_numpy
     with open(out_path, "w") as f:
         json.dump(out, f)
     return 0
@@ -106,17 +116,25 @@ def open_episodes(stack, mon, cfg, episodes, rate_hz):
     return eps
 
 
-def check_once(ep, batch, samples):
+def check_once(ep, batch, samples, asynchronous=False):
     import numpy as np
 
     buf = ep.loan()
     np.copyto(buf, batch)
     t = time.perf_counter_ns()
-    v = ep.check(buf)
+    if asynchronous:
+        previous = ep.submit(buf)
+        assert previous is None, "every verdict is collected before the next submit"
+        submitted = (time.perf_counter_ns() - t) / 1e3
+        v = ep.verdict()
+    else:
+        v = ep.check(buf)
     rtt = (time.perf_counter_ns() - t) / 1e3
     if samples is not None:
         samples["rtt_us"].append(rtt)
         samples["compute_us"].append(v.compute_us)
+        if asynchronous:
+            samples["submit_us"].append(submitted)
 
 
 def client(plan_path):
@@ -130,13 +148,14 @@ def client(plan_path):
     pool = np.fromfile(plan["pool"], dtype=np.float32).reshape(POOL_LEN, b, h, a)
     episodes, warmup, queries = plan["episodes"], plan["warmup"], plan["queries"]
     rate = plan.get("rate_hz")
-    samples = {"rtt_us": [], "compute_us": [], "floor_us": [], "in_process_us": []}
+    samples = {"rtt_us": [], "compute_us": [], "floor_us": [], "in_process_us": [], "submit_us": []}
+    asynchronous = bool(plan.get("asynchronous", False))
     mon = sentinel.connect(prefix=plan["prefix"], timeout_s=plan["timeout_s"])
     with contextlib.ExitStack() as stack:
         eps = open_episodes(stack, mon, cfg, episodes, rate)
         for q in range(warmup):
             for e, ep in enumerate(eps):
-                check_once(ep, pool[(q + e) % POOL_LEN], None)
+                check_once(ep, pool[(q + e) % POOL_LEN], None, asynchronous)
         print("READY", flush=True)
         sys.stdin.readline()
         start = time.perf_counter()
@@ -150,7 +169,7 @@ def client(plan_path):
                     delay = due - time.perf_counter()
                     if delay > 0:
                         time.sleep(delay)
-                check_once(ep, pool[(q + e) % POOL_LEN], samples)
+                check_once(ep, pool[(q + e) % POOL_LEN], samples, asynchronous)
         # Written before the episodes end (leaving the block), like the Rust client.
         with open(plan["out"], "w") as f:
             json.dump(samples, f)

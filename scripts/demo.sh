@@ -24,4 +24,5 @@ mkdir -p "$out"
 echo
 echo "== the same recordings re-scored offline: sentinel evaluate"
 "$bin/sentinel" evaluate --calibration "$out/calibration.toml" \
-    "$out/episodes/in_distribution" "$out/episodes/large_object" "$out/episodes/stuck_object"
+    "$out/episodes/in_distribution" "$out/episodes/large_object" "$out/episodes/stuck_object" \
+    "$out/episodes/moved_goal"

@@ -6,4 +6,6 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 "$root/scripts/fetch-mujoco.sh"
 cargo clippy -p sentinel-sim --all-targets -- -D warnings
+# The end-to-end test starts the real daemon binary found beside the test executables.
+cargo build -p sentineld --bins
 cargo test -p sentinel-sim

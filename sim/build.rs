@@ -1,8 +1,7 @@
 //! Lets binaries and tests find libmujoco.so at run time without LD_LIBRARY_PATH.
 
+include!("mujoco_rpath.rs");
+
 fn main() {
-    println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
-    if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
-        println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
-    }
+    mujoco_rpath(true);
 }

@@ -48,7 +48,17 @@ impl Loop {
         let mut buffer = episode.loan(false).context("loaning a check buffer")?;
         buffer.batch_mut().copy_from_slice(pool_batch(&self.pool, self.payload_len, e, q));
         let start = Instant::now();
-        let verdict = episode.check(buffer).context("check")?;
+        let verdict = if self.plan.asynchronous {
+            let previous = episode.submit(buffer).context("submit")?;
+            ensure!(previous.is_none(), "every verdict is collected before the next submit");
+            let submitted = start.elapsed();
+            if record {
+                self.samples.submit_us.push(micros(submitted));
+            }
+            episode.verdict().context("verdict")?
+        } else {
+            episode.check(buffer).context("check")?
+        };
         let rtt = start.elapsed();
         if record {
             self.samples.rtt_us.push(micros(rtt));
@@ -173,6 +183,7 @@ pub fn run_client_process(plan_path: &std::path::Path) -> Result<()> {
         compute_us: Vec::with_capacity(per_kind),
         floor_us: Vec::with_capacity(per_kind),
         in_process_us: Vec::with_capacity(per_kind),
+        submit_us: Vec::with_capacity(if plan.asynchronous { per_kind } else { 0 }),
     };
     let frame = if plan.frames { vec![0; FRAME_SIDE * FRAME_SIDE * 3] } else { Vec::new() };
     let mut state =

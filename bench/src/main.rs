@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 use sentinel_bench::echo::{self, WakeMode};
 use sentinel_bench::run::{self, Options, WakeSelection};
@@ -86,17 +86,6 @@ enum Mode {
     },
 }
 
-fn default_sentineld() -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating this binary")?;
-    let dir = exe.parent().context("binary has no folder")?;
-    // Next to this binary (target/<profile>/), or one up when run from target/<profile>/deps.
-    let here = dir.join("sentineld");
-    if here.exists() {
-        return Ok(here);
-    }
-    Ok(dir.parent().map(|p| p.join("sentineld")).filter(|p| p.exists()).unwrap_or(here))
-}
-
 fn main() -> Result<()> {
     let args = Args::parse();
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
@@ -113,9 +102,11 @@ fn main() -> Result<()> {
                 episodes: args.episodes,
                 rate_hz: args.rate_hz,
                 back_to_back: !args.no_back_to_back,
+                // Next to this binary (target/<profile>/), one up when run from
+                // target/<profile>/deps, or $SENTINELD_BIN.
                 sentineld: match args.sentineld {
                     Some(p) => p,
-                    None => default_sentineld()?,
+                    None => sentinel_launcher::find_sentineld(None)?,
                 },
                 python: args.python,
                 no_python: args.no_python,

@@ -40,6 +40,10 @@ pub struct ClientPlan {
     /// daemon's VLM monitor does.
     #[serde(default)]
     pub frames: bool,
+    /// Check asynchronously: `submit` the batch, then collect the `verdict` (at once, so the
+    /// round trip is submit -> verdict ready; a policy would execute its chunk in between).
+    #[serde(default)]
+    pub asynchronous: bool,
     /// Longest wait for any answer, seconds.
     pub timeout_s: f64,
     /// Where to write the [`ClientSamples`] JSON.
@@ -57,6 +61,9 @@ pub struct ClientSamples {
     pub floor_us: Vec<f64>,
     /// STAC computed in-process on the same pair of batches.
     pub in_process_us: Vec<f64>,
+    /// Asynchronous checks: how long `submit` took to return.
+    #[serde(default)]
+    pub submit_us: Vec<f64>,
 }
 
 /// Where in a period each step of an episode slot happens (fractions of the slot): the check,

@@ -3,9 +3,10 @@
 
 use std::path::Path;
 
-use anyhow::{Result, anyhow};
+use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use sentinel_plot::{Figure, Format, PlotError, drawing_error, legend, render};
 
 /// The samples of one run's panel.
 pub struct Panel {
@@ -35,10 +36,15 @@ pub fn write_cdfs(path: &Path, panels: &[Panel]) -> Result<()> {
     let rows = (panels.len() as u32).div_ceil(COLUMNS);
     let cols = COLUMNS.min(panels.len() as u32);
     let size = (PANEL.0 * cols, PANEL.1 * rows);
-    match path.extension().and_then(|e| e.to_str()) {
-        Some("png") => draw(BitMapBackend::new(path, size).into_drawing_area(), panels, rows, cols),
-        _ => draw(SVGBackend::new(path, size).into_drawing_area(), panels, rows, cols),
-    }
+    render(path, Format::of_path(path), size, &Cdfs { panels, rows, cols })?;
+    Ok(())
+}
+
+/// The panels of [`write_cdfs`] on a `rows` x `cols` grid.
+struct Cdfs<'a> {
+    panels: &'a [Panel],
+    rows: u32,
+    cols: u32,
 }
 
 fn cdf(values: &[f64]) -> Vec<(f64, f64)> {
@@ -54,59 +60,52 @@ fn cdf(values: &[f64]) -> Vec<(f64, f64)> {
     pts
 }
 
-fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, panels: &[Panel], rows: u32, cols: u32) -> Result<()>
-where
-    DB::ErrorType: 'static,
-{
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("{e:?}");
-    root.fill(&WHITE).map_err(err)?;
-    let areas = root.split_evenly((rows as usize, cols as usize));
-    for (panel, area) in panels.iter().zip(areas) {
-        let curves: Vec<(&str, Vec<(f64, f64)>)> = panel.series.iter().map(|(l, v)| (*l, cdf(v))).collect();
-        let all = curves.iter().flat_map(|c| c.1.iter().map(|p| p.0));
-        let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
-        if !lo.is_finite() {
-            continue;
-        }
-        let (lo, hi) = (lo * 0.8, (hi * 1.25).max(lo * 2.0));
-        let mut chart = ChartBuilder::on(&area)
-            .caption(&panel.title, ("sans-serif", 15))
-            .margin(8)
-            .x_label_area_size(32)
-            .y_label_area_size(40)
-            .build_cartesian_2d((lo..hi).log_scale(), 0.0..1.0)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc("microseconds (log)")
-            .y_desc("CDF")
-            .x_labels(6)
-            .y_labels(5)
-            .light_line_style(WHITE.mix(0.0))
-            .draw()
-            .map_err(err)?;
-        for (i, (label, pts)) in curves.into_iter().enumerate() {
-            if pts.is_empty() {
+impl Figure for Cdfs<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError>
+    where
+        DB::ErrorType: 'static,
+    {
+        let err = drawing_error;
+        let areas = root.split_evenly((self.rows as usize, self.cols as usize));
+        for (panel, area) in self.panels.iter().zip(areas) {
+            let curves: Vec<(&str, Vec<(f64, f64)>)> = panel.series.iter().map(|(l, v)| (*l, cdf(v))).collect();
+            let all = curves.iter().flat_map(|c| c.1.iter().map(|p| p.0));
+            let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+            if !lo.is_finite() {
                 continue;
             }
-            let color = COLORS[i % COLORS.len()];
+            let (lo, hi) = (lo * 0.8, (hi * 1.25).max(lo * 2.0));
+            let mut chart = ChartBuilder::on(&area)
+                .caption(&panel.title, ("sans-serif", 15))
+                .margin(8)
+                .x_label_area_size(32)
+                .y_label_area_size(40)
+                .build_cartesian_2d((lo..hi).log_scale(), 0.0..1.0)
+                .map_err(err)?;
             chart
-                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
-                .map_err(err)?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
+                .configure_mesh()
+                .x_desc("microseconds (log)")
+                .y_desc("CDF")
+                .x_labels(6)
+                .y_labels(5)
+                .light_line_style(WHITE.mix(0.0))
+                .draw()
+                .map_err(err)?;
+            for (i, (label, pts)) in curves.into_iter().enumerate() {
+                if pts.is_empty() {
+                    continue;
+                }
+                let color = COLORS[i % COLORS.len()];
+                chart
+                    .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
+            }
+            legend(&mut chart, SeriesLabelPosition::LowerRight, Some(11))?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .label_font(("sans-serif", 11))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        Ok(())
     }
-    root.present().map_err(err)?;
-    Ok(())
 }
 
 #[cfg(test)]

@@ -1,22 +1,20 @@
-//! Child processes of the harness: the real `sentineld` (own config, unique prefix), the echo
-//! server, and the client processes; their start handshake, CPU time and shutdown.
+//! Child processes of the harness: the real `sentineld` (started by `sentinel-launcher`: own
+//! config, unique prefix), the echo server, and the client processes; their start handshake,
+//! CPU time and shutdown.
 
 use std::io::{BufRead, BufReader, Lines, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use sentinel_launcher::{Daemon, DaemonConfig, Launch, Wake};
 
 use crate::echo::WakeMode;
 
-static COUNTER: AtomicUsize = AtomicUsize::new(0);
-
 /// A service prefix no other run (or parallel test) uses.
 pub fn unique_prefix(name: &str) -> String {
-    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) % 1_000_000_000;
-    format!("sentinel-bench/{name}-{}-{}-{nanos}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+    sentinel_launcher::unique_prefix("sentinel-bench", name)
 }
 
 /// A child that is asked to stop with SIGTERM (SIGKILL after 10 s) when dropped.
@@ -68,20 +66,20 @@ impl Drop for Managed {
 /// The sentineld configuration of a benchmark daemon: the shipped defaults except the prefix,
 /// the wake-up mode, no calibration folder (scores are computed, no alarm is raised: the
 /// compute is the same), no recording, and the VLM monitor only when `vlm_config` is given.
-pub fn daemon_config(prefix: &str, wake: WakeMode, vlm_config: Option<&Path>) -> String {
-    let vlm = vlm_config.map_or(String::new(), |p| toml_string(&p.to_string_lossy()));
-    format!(
-        "[service]\nprefix = {}\nwake = \"{}\"\nmax_clients = 128\nmax_episodes = 512\n\
-         [tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[log]\nfilter = \"warn\"\n\
-         [vlm]\nconfig = {}\n",
-        toml_string(prefix),
-        wake.config_value(),
-        if vlm.is_empty() { "\"\"".to_owned() } else { vlm }
-    )
-}
-
-fn toml_string(s: &str) -> String {
-    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+pub fn daemon_config(prefix: &str, wake: WakeMode, vlm_config: Option<&Path>) -> DaemonConfig {
+    let mut config = DaemonConfig::new(prefix);
+    config.service.wake = Some(match wake {
+        WakeMode::Event => Wake::Event,
+        WakeMode::BusyPoll => Wake::BusyPoll,
+    });
+    config.service.max_clients = Some(128);
+    config.service.max_episodes = Some(512);
+    config.tasks.dir = Some(PathBuf::new());
+    config.tasks.calibration_dir = Some(PathBuf::new());
+    config.recording.dir = Some(PathBuf::new());
+    config.log.filter = Some("warn".into());
+    config.vlm.config = Some(vlm_config.map_or_else(PathBuf::new, Path::to_path_buf));
+    config
 }
 
 /// Starts `sentineld` with its own config file in `dir`; its log goes to `dir/sentineld.log`.
@@ -91,25 +89,21 @@ pub fn start_daemon(
     prefix: &str,
     wake: WakeMode,
     vlm_config: Option<&Path>,
-) -> Result<Managed> {
-    let config = dir.join("sentineld.toml");
-    std::fs::write(&config, daemon_config(prefix, wake, vlm_config))
-        .with_context(|| format!("writing {}", config.display()))?;
-    let log = std::fs::File::create(dir.join("sentineld.log"))?;
-    let child = Command::new(sentineld)
-        .arg("--config")
-        .arg(&config)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .with_context(|| format!("starting {}", sentineld.display()))?;
-    Ok(Managed { child, what: format!("sentineld ({})", sentineld.display()) })
+) -> Result<Daemon> {
+    Ok(Launch::new(daemon_config(prefix, wake, vlm_config), dir).binary(sentineld).spawn()?)
+}
+
+/// Fails if the daemon already exited.
+pub fn ensure_running(daemon: &mut Daemon) -> Result<()> {
+    if let Some(status) = daemon.child.try_wait()? {
+        bail!("sentineld ({}) exited early ({status})", daemon.binary().display());
+    }
+    Ok(())
 }
 
 /// The daemon's log, for error messages.
 pub fn daemon_log(dir: &Path) -> String {
-    std::fs::read_to_string(dir.join("sentineld.log")).unwrap_or_default()
+    std::fs::read_to_string(dir.join(sentinel_launcher::LOG_FILE)).unwrap_or_default()
 }
 
 /// Starts this binary's echo server and waits for its `READY`.
@@ -237,13 +231,17 @@ mod tests {
 
     #[test]
     fn daemon_config_is_toml() {
-        let text = daemon_config("a\"b", WakeMode::BusyPoll, None);
+        let text = daemon_config("a\"b", WakeMode::BusyPoll, None).to_toml().unwrap();
         let v: toml::Value = toml::from_str(&text).unwrap();
         assert_eq!(v["service"]["prefix"].as_str(), Some("a\"b"));
         assert_eq!(v["service"]["wake"].as_str(), Some("busy_poll"));
+        assert_eq!(v["service"]["max_episodes"].as_integer(), Some(512));
+        assert_eq!(v["tasks"]["calibration_dir"].as_str(), Some(""));
+        assert_eq!(v["recording"]["dir"].as_str(), Some(""));
         assert_eq!(v["vlm"]["config"].as_str(), Some(""));
-        let text = daemon_config("p", WakeMode::Event, Some(Path::new("/tmp/x \"y\".toml")));
+        let text = daemon_config("p", WakeMode::Event, Some(Path::new("/tmp/x \"y\".toml"))).to_toml().unwrap();
         let v: toml::Value = toml::from_str(&text).unwrap();
+        assert_eq!(v["service"]["wake"].as_str(), Some("event"));
         assert_eq!(v["vlm"]["config"].as_str(), Some("/tmp/x \"y\".toml"));
     }
 }

@@ -1,5 +1,6 @@
 //! The Python side: `bench/latency_python.py` run with the repository's `.venv` interpreter,
-//! for the authors' NumPy + scikit-learn STAC (timed per query) and the Python client's checks.
+//! for the two Python alternatives of STAC (the authors' NumPy + scikit-learn way and
+//! vectorised NumPy float32, timed per query) and the Python client's checks.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -66,18 +67,28 @@ struct Job {
     warmup: bool,
 }
 
-/// Times the authors' STAC (NumPy + scikit-learn) on each config's pool, back to back: `queries`
-/// per config, or fewer (at least one) once `budget_s` seconds are spent on it.
-/// One unrecorded warm-up call per config first if `warmup`.
-/// `Err(note)` when NumPy or scikit-learn is missing.
-pub fn sklearn_in_process(
+/// Per config, the microseconds of each timed query of each Python alternative.
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+pub struct PythonInProcess {
+    /// The authors' way: NumPy + scikit-learn (`shared/benches/stac_sklearn.py`).
+    pub sklearn: BTreeMap<String, Vec<f64>>,
+    /// Vectorised NumPy float32 (`shared/benches/stac_numpy.py`).
+    pub numpy: BTreeMap<String, Vec<f64>>,
+}
+
+/// Times the authors' STAC (NumPy + scikit-learn) and the vectorised NumPy float32 one on each
+/// config's pool, back to back and interleaved (both on the same pair, query after query):
+/// `queries` per config, or fewer (at least one) once `budget_s` seconds are spent on it.
+/// One unrecorded warm-up call of each per config first if `warmup`.
+/// `Err(note)` when NumPy, SciPy or scikit-learn is missing.
+pub fn python_in_process(
     python: &Path,
     dir: &Path,
     configs: &[(BenchConfig, PathBuf)],
     queries: usize,
     budget_s: f64,
     warmup: bool,
-) -> Result<Result<BTreeMap<String, Vec<f64>>, String>> {
+) -> Result<Result<PythonInProcess, String>> {
     let mut jobs = Vec::new();
     for (config, pool) in configs {
         let (gamma, bw) = config.rule_args()?;

@@ -31,6 +31,10 @@ pub struct Run {
     /// STAC computed in the client's process: `StacWorkspace` for Rust, NumPy + scikit-learn
     /// (the authors' way) for Python.
     pub in_process_us: Option<Percentiles>,
+    /// Python rows: the vectorised NumPy float32 STAC (`shared/benches/stac_numpy.py`) timed
+    /// on the same pairs as `in_process_us`, interleaved with it.
+    #[serde(default)]
+    pub in_process_numpy_us: Option<Percentiles>,
     /// Daemon CPU time over the measured part / its wall time, percent of one core.
     pub daemon_cpu_percent: Option<f64>,
     /// sentineld's `service.wake` (and the echo's).
@@ -38,6 +42,16 @@ pub struct Run {
     /// Whether the daemon's VLM monitor was on (frames sent, the model asked).
     #[serde(default)]
     pub vlm: bool,
+    /// The daemon's `[compute] threads`.
+    #[serde(default = "one")]
+    pub threads: usize,
+    /// Whether the client checked asynchronously (`submit` then `verdict`; `rtt_us` is then
+    /// submit -> verdict ready).
+    #[serde(default)]
+    pub asynchronous: bool,
+    /// Asynchronous runs: how long `submit` took to return.
+    #[serde(default)]
+    pub submit_us: Option<Percentiles>,
     /// Concurrent episodes per client process.
     pub episodes_per_client: usize,
     /// How the queries were paced.
@@ -99,6 +113,14 @@ pub struct Report {
     pub notes: Vec<String>,
 }
 
+fn one() -> usize {
+    1
+}
+
+fn mode_cell(asynchronous: bool) -> &'static str {
+    if asynchronous { "async" } else { "sync" }
+}
+
 fn cell(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| if v.abs() >= 100.0 { format!("{v:.0}") } else { format!("{v:.1}") })
 }
@@ -114,6 +136,8 @@ pub fn table(runs: &[Run]) -> String {
         "client",
         "wake",
         "vlm",
+        "thr",
+        "mode",
         "rate",
         "cl",
         "ep",
@@ -133,11 +157,12 @@ pub fn table(runs: &[Run]) -> String {
         "p99",
         "in-proc p50",
         "p99",
+        "submit p50",
         "cpu %",
     ];
     // Names and settings left-aligned, figures right-aligned.
     let mut table =
-        Table::new(header.iter().enumerate().map(|(c, h)| (*h, if c < 4 { Align::Left } else { Align::Right })));
+        Table::new(header.iter().enumerate().map(|(c, h)| (*h, if c < 6 { Align::Left } else { Align::Right })));
     for r in runs {
         let [a50, a99, a999, amax] = quad(&r.rtt_us);
         let [f50, f99, f999, fmax] = quad(&r.floor_us);
@@ -150,6 +175,8 @@ pub fn table(runs: &[Run]) -> String {
                 r.client.clone(),
                 r.wake.clone(),
                 vlm_cell(r.vlm).into(),
+                r.threads.to_string(),
+                mode_cell(r.asynchronous).into(),
                 r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
                 r.clients.to_string(),
                 r.episodes_per_client.to_string(),
@@ -169,6 +196,7 @@ pub fn table(runs: &[Run]) -> String {
                 c99,
                 i50,
                 i99,
+                cell(r.submit_us.map(|p| p.p50)),
                 cell(r.daemon_cpu_percent),
             ])
             .expect("one cell per column");
@@ -180,20 +208,50 @@ pub fn table(runs: &[Run]) -> String {
     out
 }
 
+/// Per config, in-process STAC p50 three ways and the ratios: ours (the Rust client's
+/// `StacWorkspace`, one thread, from the first Rust run that timed it), vectorised NumPy float32
+/// and the authors' NumPy + scikit-learn (from the Python run). Microseconds.
+pub fn in_process_table(runs: &[Run]) -> String {
+    let mut configs: Vec<&str> = Vec::new();
+    for r in runs {
+        if !configs.contains(&r.config.as_str()) {
+            configs.push(&r.config);
+        }
+    }
+    let header = ["in-process STAC", "ours p50", "NumPy f32 p50", "NumPy / ours", "sklearn p50", "sklearn / ours"];
+    let mut table =
+        Table::new(header.iter().enumerate().map(|(c, h)| (*h, if c < 1 { Align::Left } else { Align::Right })));
+    let ratio = |a: Option<f64>, b: Option<f64>| a.zip(b).map_or("-".into(), |(a, b)| format!("{:.1}x", a / b));
+    for config in configs {
+        let p50 = |client: &str, pick: fn(&Run) -> Option<Percentiles>| {
+            runs.iter().filter(|r| r.config == config && r.client == client).find_map(pick).map(|p| p.p50)
+        };
+        let ours = p50("rust", |r| r.in_process_us);
+        let numpy = p50("python", |r| r.in_process_numpy_us);
+        let sklearn = p50("python", |r| r.in_process_us);
+        table
+            .row([config.to_string(), cell(ours), cell(numpy), ratio(numpy, ours), cell(sklearn), ratio(sklearn, ours)])
+            .expect("one cell per column");
+    }
+    table.render()
+}
+
 /// The table in Markdown (for docs/latency.md).
 pub fn markdown_table(runs: &[Run]) -> String {
     let mut out = String::from(
-        "| config | client | wake | vlm | rate | clients | ep/client | queries | rtt p50 / p99 / p99.9 / max | floor p50 / p99 / p99.9 / max | added p50 / p99 / p99.9 | daemon compute p50 / p99 | in-process p50 / p99 | daemon CPU % |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| config | client | wake | vlm | threads | mode | rate | clients | ep/client | queries | rtt p50 / p99 / p99.9 / max | floor p50 / p99 / p99.9 / max | added p50 / p99 / p99.9 | daemon compute p50 / p99 | in-process p50 / p99 | submit p50 / p99 | daemon CPU % |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in runs {
         let q = |p: &Option<Percentiles>, n: usize| quad(p)[..n].join(" / ");
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.config,
             r.client,
             r.wake,
             vlm_cell(r.vlm),
+            r.threads,
+            mode_cell(r.asynchronous),
             r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
             r.clients,
             r.episodes_per_client,
@@ -203,6 +261,7 @@ pub fn markdown_table(runs: &[Run]) -> String {
             q(&r.added_us, 3),
             q(&r.daemon_compute_us, 2),
             q(&r.in_process_us, 2),
+            q(&r.submit_us, 2),
             cell(r.daemon_cpu_percent)
         );
     }
@@ -213,10 +272,25 @@ fn vlm_cell(on: bool) -> &'static str {
     if on { "on" } else { "off" }
 }
 
-/// The event-driven 10 Hz run of `config` (VLM off: the targets are about STAC's part).
+/// The event-driven 10 Hz, one-thread, synchronous run of `config` (VLM off: the targets are
+/// about STAC's part).
 fn find<'a>(runs: &'a [Run], config: &str, client: &str, clients: usize) -> Option<&'a Run> {
+    find_variant(runs, config, client, clients, 1, false)
+}
+
+/// [`find`] with `threads` compute threads, sync or async.
+fn find_variant<'a>(
+    runs: &'a [Run],
+    config: &str,
+    client: &str,
+    clients: usize,
+    threads: usize,
+    asynchronous: bool,
+) -> Option<&'a Run> {
     runs.iter().find(|r| {
         !r.vlm
+            && r.threads == threads
+            && r.asynchronous == asynchronous
             && r.config == config
             && r.client == client
             && r.clients == clients
@@ -230,13 +304,36 @@ fn find<'a>(runs: &'a [Run], config: &str, client: &str, clients: usize) -> Opti
 pub fn targets(runs: &[Run]) -> Vec<Target> {
     let mut out = Vec::new();
     for client in ["rust", "python"] {
-        for config in ["pusht", "close_box", "push_chair"] {
-            let run = find(runs, config, client, 1);
-            out.push(Target {
-                target: format!("{config}, {client} client, 10 Hz: added p99 < 1000 us"),
-                measured: run.and_then(|r| r.added_us).map_or("not measured".into(), |a| format!("{:.0} us", a.p99)),
-                met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
-            });
+        for threads in [1, 2] {
+            for config in ["pusht", "close_box", "push_chair", "vla_stress"] {
+                let run = find_variant(runs, config, client, 1, threads, false);
+                out.push(Target {
+                    target: format!("{config}, {client} client, {threads} thread(s), 10 Hz, sync: added p99 < 1000 us"),
+                    measured: run
+                        .and_then(|r| r.added_us)
+                        .map_or("not measured".into(), |a| format!("{:.0} us", a.p99)),
+                    met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
+                });
+            }
+        }
+    }
+    for client in ["rust", "python"] {
+        for threads in [1, 2] {
+            for config in ["pusht", "close_box", "push_chair"] {
+                let run = find_variant(runs, config, client, 1, threads, true);
+                let (submit, rtt) = (run.and_then(|r| r.submit_us), run.and_then(|r| r.rtt_us));
+                out.push(Target {
+                    target: format!(
+                        "{config}, {client} client, {threads} thread(s), 10 Hz, async: submit p50 <= 30 us, \
+                         verdict ready p99 < 1000 us after submit"
+                    ),
+                    measured: match (submit, rtt) {
+                        (Some(s), Some(t)) => format!("submit p50 {:.1} us, verdict ready p99 {:.0} us", s.p50, t.p99),
+                        _ => "not measured".into(),
+                    },
+                    met: submit.zip(rtt).map(|(s, t)| s.p50 <= 30.0 && t.p99 < 1000.0),
+                });
+            }
         }
     }
     let run = find(runs, "pusht", "rust", 1);
@@ -271,9 +368,9 @@ pub fn targets(runs: &[Run]) -> Vec<Target> {
         met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
     });
     out.push(Target {
-        target: "pusht, 64 concurrent policies at 10 Hz: daemon < 50% of one core".into(),
+        target: "pusht, 64 concurrent policies at 10 Hz: daemon < 25% of one core".into(),
         measured: run.and_then(|r| r.daemon_cpu_percent).map_or("not measured".into(), |c| format!("{c:.1}%")),
-        met: run.and_then(|r| r.daemon_cpu_percent).map(|c| c < 50.0),
+        met: run.and_then(|r| r.daemon_cpu_percent).map(|c| c < 25.0),
     });
     out
 }

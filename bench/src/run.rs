@@ -12,10 +12,11 @@ use crate::configs::BenchConfig;
 use crate::echo::WakeMode;
 use crate::plan::{ClientPlan, ClientSamples, client_phase, pacing_text};
 use crate::plot::Panel;
-use crate::processes::{self, ClientProcess, Managed};
+use crate::processes::{self, ClientProcess};
 use crate::report::{Report, Run};
 use crate::stats::Percentiles;
 use crate::{machine, pool, python, report};
+use sentinel_launcher::{Daemon, Launch};
 use sentinel_vlm::local_provider::{ANSWER_OK, LocalVlmProvider};
 
 /// Which wake-up modes run.
@@ -105,7 +106,14 @@ pub struct Case {
     /// The daemon's VLM monitor is on (asking a local model server) and the client publishes
     /// a camera frame before every check.
     pub vlm: bool,
+    /// The daemon's `[compute] threads`.
+    pub threads: usize,
+    /// The client checks asynchronously (`submit`, then `verdict`).
+    pub asynchronous: bool,
 }
+
+/// The `[compute] threads` and sync / async variants every config runs in, Rust and Python.
+pub const VARIANTS: [(usize, bool); 4] = [(1, false), (1, true), (2, false), (2, true)];
 
 /// How long the local model server takes to answer (a hosted VLM takes seconds).
 const VLM_ANSWER_LATENCY: Duration = Duration::from_secs(1);
@@ -144,11 +152,16 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         queries,
         wake,
         vlm: false,
+        threads: 1,
+        asynchronous: false,
     };
     let mut cases = Vec::new();
     for &wake in wakes {
         for config in &configs {
-            cases.push(rust(config, rate, 1, episodes, paced_queries(1), wake));
+            for (threads, asynchronous) in VARIANTS {
+                let case = rust(config, rate, 1, episodes, paced_queries(1), wake);
+                cases.push(Case { threads, asynchronous, ..case });
+            }
         }
         if options.back_to_back {
             for config in &configs {
@@ -196,6 +209,7 @@ impl Merged {
         self.samples.compute_us.extend(s.compute_us);
         self.samples.floor_us.extend(s.floor_us);
         self.samples.in_process_us.extend(s.in_process_us);
+        self.samples.submit_us.extend(s.submit_us);
     }
 }
 
@@ -229,7 +243,7 @@ fn run_clients(
     specs: Vec<(ClientKind, ClientPlan)>,
     dir: &Path,
     python: Option<&Path>,
-    daemon: Option<&mut Managed>,
+    daemon: Option<&mut Daemon>,
     budget: Duration,
 ) -> Result<Merged> {
     let mut clients = Vec::with_capacity(specs.len());
@@ -240,7 +254,7 @@ fn run_clients(
     }
     let mut daemon = daemon;
     if let Some(d) = daemon.as_deref_mut() {
-        d.ensure_running()?;
+        processes::ensure_running(d)?;
     }
     let cpu_start = daemon.as_deref().map(|d| processes::cpu_seconds(d.pid())).transpose()?;
     let start = Instant::now();
@@ -291,6 +305,7 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     let prefix = processes::unique_prefix(&case.config.name);
     let plan = |index: usize, sentinel: bool, echo: bool, in_process: bool, phase: f64| ClientPlan {
         frames: sentinel && case.vlm,
+        asynchronous: sentinel && case.asynchronous,
         prefix: prefix.clone(),
         client_index: index,
         config: case.config.clone(),
@@ -327,8 +342,11 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
         None
     };
     let vlm_config = provider.as_ref().map(|_| daemon_dir.join("vlm.toml"));
-    let start_daemon =
-        || processes::start_daemon(&options.sentineld, &daemon_dir, &prefix, case.wake, vlm_config.as_deref());
+    let start_daemon = || -> Result<Daemon> {
+        let mut config = processes::daemon_config(&prefix, case.wake, vlm_config.as_deref());
+        config.merge_toml(&format!("[compute]\nthreads = {}\n", case.threads))?;
+        Ok(Launch::new(config, &daemon_dir).binary(&options.sentineld).spawn()?)
+    };
     let with_log = |e: anyhow::Error| e.context(format!("sentineld log:\n{}", processes::daemon_log(&daemon_dir)));
 
     let mut merged = match (case.client, case.wake) {
@@ -399,7 +417,7 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
     let floor = Percentiles::of(&s.floor_us);
     let mut pacing = pacing_text(case.rate_hz, case.episodes);
     if case.client == ClientKind::Python {
-        pacing.push_str("; in_process_us: NumPy + scikit-learn, back to back");
+        pacing.push_str("; in_process_us: NumPy + scikit-learn, in_process_numpy_us: NumPy f32, back to back");
     }
     if let Some(vlm) = &merged.vlm {
         pacing.push_str(&format!(
@@ -423,6 +441,10 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
         added_us: rtt.zip(floor).map(|(r, f)| r.minus(&f)),
         daemon_compute_us: Percentiles::of(&s.compute_us),
         in_process_us: Percentiles::of(in_process.unwrap_or(&s.in_process_us)),
+        in_process_numpy_us: None,
+        threads: case.threads,
+        asynchronous: case.asynchronous,
+        submit_us: Percentiles::of(&s.submit_us),
         daemon_cpu_percent: merged.cpu_percent,
         wake: case.wake.config_value().into(),
         vlm: case.vlm,
@@ -437,11 +459,13 @@ fn panel(run: &Run, merged: &Merged, in_process: Option<&[f64]>) -> Panel {
     let rate = run.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz"));
     Panel {
         title: format!(
-            "{} {} {rate} x{} ({}{})",
+            "{} {} {rate} x{} ({}, {}t {}{})",
             run.config,
             run.client,
             run.clients,
             run.wake,
+            run.threads,
+            if run.asynchronous { "async" } else { "sync" },
             if run.vlm { ", VLM on" } else { "" }
         ),
         series: vec![
@@ -478,7 +502,7 @@ pub fn run(options: &Options) -> Result<Report> {
 
     // Python: the authors' STAC for every config, and the Python client's cases if it imports.
     let mut notes: Vec<String> = Vec::new();
-    let mut sklearn: Option<BTreeMap<String, Vec<f64>>> = None;
+    let mut alternatives: Option<python::PythonInProcess> = None;
     let mut python_client_note: Option<String> = None;
     let interpreter = if options.no_python {
         Err("--no-python given".to_string())
@@ -493,13 +517,15 @@ pub fn run(options: &Options) -> Result<Report> {
                 .map(|n| Ok((BenchConfig::by_name(n)?, pools[n].clone())))
                 .collect::<Result<_>>()?;
             let (n, budget) = if options.quick { (5, 0.3) } else { (200, 20.0) };
-            eprintln!("sentinel-bench: timing NumPy + scikit-learn STAC ({n} queries or {budget} s per config)");
+            eprintln!(
+                "sentinel-bench: timing NumPy + scikit-learn and NumPy f32 STAC ({n} queries or {budget} s per config)"
+            );
             let started = Instant::now();
             // The quick run skips the warm-up call: one query of the VLA case takes seconds.
-            let times = python::sklearn_in_process(py, work.path(), &jobs, n, budget, !options.quick)?;
+            let times = python::python_in_process(py, work.path(), &jobs, n, budget, !options.quick)?;
             eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
             match times {
-                Ok(times) => sklearn = Some(times),
+                Ok(times) => alternatives = Some(times),
                 Err(skip) => notes.push(format!("Python alternative skipped: {skip}")),
             }
             match python::probe_client(py) {
@@ -509,16 +535,20 @@ pub fn run(options: &Options) -> Result<Report> {
                             .iter()
                             .find(|c| c.config.name == *name && c.clients == 1 && c.rate_hz.is_some())
                             .map(|c| c.queries);
-                        cases.push(Case {
-                            config: BenchConfig::by_name(name)?,
-                            client: ClientKind::Python,
-                            rate_hz: Some(options.rate_hz),
-                            clients: 1,
-                            episodes: options.episodes.unwrap_or(5),
-                            queries: queries.unwrap_or(30),
-                            wake: WakeMode::Event,
-                            vlm: false,
-                        });
+                        for (threads, asynchronous) in VARIANTS {
+                            cases.push(Case {
+                                config: BenchConfig::by_name(name)?,
+                                client: ClientKind::Python,
+                                rate_hz: Some(options.rate_hz),
+                                clients: 1,
+                                episodes: options.episodes.unwrap_or(5),
+                                queries: queries.unwrap_or(30),
+                                wake: WakeMode::Event,
+                                vlm: false,
+                                threads,
+                                asynchronous,
+                            });
+                        }
                     }
                 }
                 Err(skip) => python_client_note = Some(format!("Python client runs skipped: {skip}")),
@@ -532,7 +562,7 @@ pub fn run(options: &Options) -> Result<Report> {
     let total = cases.len();
     for (i, case) in cases.iter().enumerate() {
         eprintln!(
-            "sentinel-bench: [{}/{total}] {} {} {} x{} clients x{} episodes x{} queries ({}{})",
+            "sentinel-bench: [{}/{total}] {} {} {} x{} clients x{} episodes x{} queries ({}, {} thread(s), {}{})",
             i + 1,
             case.config.name,
             case.client.name(),
@@ -541,13 +571,18 @@ pub fn run(options: &Options) -> Result<Report> {
             case.episodes,
             case.queries,
             case.wake.config_value(),
+            case.threads,
+            if case.asynchronous { "async" } else { "sync" },
             if case.vlm { ", VLM on" } else { "" }
         );
         let dir = work.path().join(format!("case-{i}"));
         std::fs::create_dir_all(&dir)?;
-        let in_process = match case.client {
-            ClientKind::Python => sklearn.as_ref().and_then(|m| m.get(&case.config.name)).map(Vec::as_slice),
-            ClientKind::Rust => None,
+        let (in_process, numpy) = match case.client {
+            ClientKind::Python => (
+                alternatives.as_ref().and_then(|m| m.sklearn.get(&case.config.name)).map(Vec::as_slice),
+                alternatives.as_ref().and_then(|m| m.numpy.get(&case.config.name)).map(Vec::as_slice),
+            ),
+            ClientKind::Rust => (None, None),
         };
         let started = Instant::now();
         let (merged, note) = match run_case(case, options, &pools[&case.config.name], &dir, interpreter.as_deref().ok())
@@ -562,12 +597,13 @@ pub fn run(options: &Options) -> Result<Report> {
             }
         };
         eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
-        let run = summarise(case, &merged, in_process, note);
+        let mut run = summarise(case, &merged, in_process, note);
+        run.in_process_numpy_us = numpy.and_then(Percentiles::of);
         panels.push(panel(&run, &merged, in_process));
         runs.push(run);
     }
     // Without the Python client, the authors' way still shows as Python runs with no round trip.
-    if let (Some(note), Some(times)) = (&python_client_note, &sklearn) {
+    if let (Some(note), Some(times)) = (&python_client_note, &alternatives) {
         for name in &options.configs {
             let case = Case {
                 config: BenchConfig::by_name(name)?,
@@ -578,11 +614,15 @@ pub fn run(options: &Options) -> Result<Report> {
                 queries: 0,
                 wake: WakeMode::Event,
                 vlm: false,
+                threads: 1,
+                asynchronous: false,
             };
-            let mut run = summarise(&case, &Merged::default(), times.get(name).map(Vec::as_slice), Some(note.clone()));
+            let sklearn = times.sklearn.get(name).map(Vec::as_slice);
+            let mut run = summarise(&case, &Merged::default(), sklearn, Some(note.clone()));
+            run.in_process_numpy_us = times.numpy.get(name).and_then(|t| Percentiles::of(t));
             run.pacing = format!(
-                "in_process_us only: NumPy + scikit-learn, back to back, {} queries",
-                times.get(name).map_or(0, Vec::len)
+                "in_process_us only: NumPy + scikit-learn (in_process_numpy_us: NumPy f32), back to back, {} queries",
+                sklearn.map_or(0, <[f64]>::len)
             );
             runs.push(run);
         }
@@ -604,6 +644,7 @@ pub fn run(options: &Options) -> Result<Report> {
     std::fs::write(&markdown, report::markdown_table(&report.runs))
         .with_context(|| format!("writing {}", markdown.display()))?;
     println!("{}", report::table(&report.runs));
+    println!("{}", report::in_process_table(&report.runs));
     println!("All times in microseconds. added = rtt - floor, percentile by percentile (difference of percentiles).");
     println!(
         "Machine: {} x {} ({}), load {:?} -> {:?}; shared and noisy: other tenants compile concurrently.",

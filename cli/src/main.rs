@@ -5,7 +5,8 @@
 //! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots);
 //! - `sentinel status` shows a running `sentineld`;
 //! - `sentinel vlm EPISODE` asks the configured VLM about a recorded episode;
-//! - `sentinel demo` runs the end-to-end demo of the `sentinel-sim` crate.
+//! - `sentinel demo` runs the end-to-end demo of the `sentinel-sim` crate, `sentinel budget`
+//!   its sample-budget study.
 
 /// `println!` for results: a closed stdout (`sentinel ... | head`) ends the program quietly.
 macro_rules! outln {
@@ -51,6 +52,9 @@ enum Command {
     /// The end-to-end demo: a simulated robot, a diffusion policy, the daemon watching it.
     #[cfg(feature = "demo")]
     Demo(sentinel_sim::demo::DemoArgs),
+    /// The demo's sample-budget study: STAC at smaller B, re-scored from a demo run's recordings.
+    #[cfg(feature = "demo")]
+    Budget(sentinel_sim::budget::BudgetArgs),
     /// Ask the configured VLM about a recorded episode, once, and print its answer and verdict.
     Vlm(vlm::Args),
 }
@@ -82,6 +86,8 @@ fn main() -> std::process::ExitCode {
         Command::Status(args) => status::run(args),
         #[cfg(feature = "demo")]
         Command::Demo(args) => sentinel_sim::demo::run(&args).map(|_| std::process::ExitCode::SUCCESS),
+        #[cfg(feature = "demo")]
+        Command::Budget(args) => sentinel_sim::budget::run(&args).map(|_| std::process::ExitCode::SUCCESS),
         Command::Vlm(args) => vlm::run(args),
     };
     match result {

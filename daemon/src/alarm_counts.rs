@@ -1,76 +1,72 @@
 //! Alarm counts per task and detector for `STATUS_DETAIL` (`sentinel status`): how many
 //! episodes of a task were begun (and uncalibrated), how many raised the combined alarm, and
 //! per detector how many crossed its threshold. An episode counts once per detector (the
-//! cumulative scores never decrease, so a crossing stays crossed).
+//! cumulative scores never decrease, so a crossing stays crossed): which detectors an open
+//! episode already crossed is kept in its [`crate::episode_record::EpisodeRecord`], with the
+//! [`TaskAlarmHandles`] this module hands out at BEGIN.
 //!
-//! Everything is allocated at BEGIN; the per-check update is a lookup and, on a first
-//! crossing only, a few counter increments: the check path allocates nothing.
+//! Everything is allocated at BEGIN; the per-check update is, on a first crossing only, a few
+//! relaxed atomic increments through the episode's handles: no lookup, no allocation.
 
 use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
-use sentinel_core::wire::{Verdict, verdict_flags};
+use sentinel_core::wire::MAX_DETECTORS;
 
 #[derive(Debug, Default)]
 struct TaskAlarms {
     episodes: u64,
     uncalibrated_episodes: u64,
-    alarmed_episodes: u64,
-    detectors: BTreeMap<String, u64>,
+    alarmed_episodes: Arc<AtomicU64>,
+    detectors: BTreeMap<String, Arc<AtomicU64>>,
 }
 
+/// The counters of one task an open episode adds to, resolved at BEGIN.
 #[derive(Debug)]
-struct OpenEpisode {
-    task: String,
-    /// Detector name per verdict slot (`None`: not computed in this episode).
-    names: Vec<Option<String>>,
-    crossed: u32,
-    alarmed: bool,
+pub struct TaskAlarmHandles {
+    alarmed_episodes: Arc<AtomicU64>,
+    /// The counter of each verdict slot's detector (`None`: not computed in this episode).
+    detectors: [Option<Arc<AtomicU64>>; MAX_DETECTORS],
 }
 
-/// The counters and what each open episode has already counted.
-#[derive(Debug, Default)]
-pub struct AlarmCounts {
-    tasks: HashMap<String, TaskAlarms>,
-    open: HashMap<u64, OpenEpisode>,
-}
-
-impl AlarmCounts {
-    /// An episode begun; `names[slot]` is the detector of each verdict slot it computes.
-    pub fn begun(&mut self, id: u64, task: &str, names: Vec<Option<String>>, uncalibrated: bool) {
-        let t = self.tasks.entry(task.to_owned()).or_default();
-        t.episodes += 1;
-        t.uncalibrated_episodes += uncalibrated as u64;
-        for name in names.iter().flatten() {
-            t.detectors.entry(name.clone()).or_insert(0);
+impl TaskAlarmHandles {
+    /// Counts the episode's first crossings `new` (one bit per verdict slot) and, with
+    /// `first_alarm`, its first combined alarm.
+    pub fn count(&self, new: u32, first_alarm: bool) {
+        if first_alarm {
+            self.alarmed_episodes.fetch_add(1, Ordering::Relaxed);
         }
-        self.open.insert(id, OpenEpisode { task: task.to_owned(), names, crossed: 0, alarmed: false });
-    }
-
-    /// A scored verdict of episode `id`: counts first crossings and the first combined alarm.
-    pub fn verdict(&mut self, id: u64, verdict: &Verdict) {
-        let Some(e) = self.open.get_mut(&id) else { return };
-        let new = verdict.alarm_mask & !e.crossed;
-        let alarm = verdict.flags & verdict_flags::ALARM != 0 && !e.alarmed;
-        if new == 0 && !alarm {
-            return;
-        }
-        e.crossed |= new;
-        e.alarmed |= alarm;
-        let Some(t) = self.tasks.get_mut(&e.task) else { return };
-        t.alarmed_episodes += alarm as u64;
-        for slot in 0..e.names.len().min(32) {
+        for (slot, counter) in self.detectors.iter().enumerate() {
             if new & (1 << slot) != 0
-                && let Some(name) = &e.names[slot]
-                && let Some(n) = t.detectors.get_mut(name)
+                && let Some(n) = counter
             {
-                *n += 1;
+                n.fetch_add(1, Ordering::Relaxed);
             }
         }
     }
+}
 
-    /// An episode finalised.
-    pub fn ended(&mut self, id: u64) {
-        self.open.remove(&id);
+/// The counters of every task an episode was begun for.
+#[derive(Debug, Default)]
+pub struct AlarmCounts {
+    tasks: HashMap<String, TaskAlarms>,
+}
+
+impl AlarmCounts {
+    /// An episode of `task` begun; `names[slot]` is the detector of each verdict slot it
+    /// computes. Returns the handles its checks count with.
+    pub fn begun(&mut self, task: &str, names: &[Option<String>], uncalibrated: bool) -> TaskAlarmHandles {
+        let t = self.tasks.entry(task.to_owned()).or_default();
+        t.episodes += 1;
+        t.uncalibrated_episodes += uncalibrated as u64;
+        let mut detectors: [Option<Arc<AtomicU64>>; MAX_DETECTORS] = Default::default();
+        for (slot, name) in names.iter().enumerate().take(MAX_DETECTORS) {
+            if let Some(name) = name {
+                detectors[slot] = Some(t.detectors.entry(name.clone()).or_default().clone());
+            }
+        }
+        TaskAlarmHandles { alarmed_episodes: t.alarmed_episodes.clone(), detectors }
     }
 
     /// `{task: {"episodes", "uncalibrated_episodes", "alarmed_episodes", "detectors": {name: n}}}`.
@@ -79,44 +75,19 @@ impl AlarmCounts {
             .tasks
             .iter()
             .map(|(task, t)| {
+                let detectors: BTreeMap<&str, u64> =
+                    t.detectors.iter().map(|(name, n)| (name.as_str(), n.load(Ordering::Relaxed))).collect();
                 (
                     task.as_str(),
                     serde_json::json!({
                         "episodes": t.episodes,
                         "uncalibrated_episodes": t.uncalibrated_episodes,
-                        "alarmed_episodes": t.alarmed_episodes,
-                        "detectors": t.detectors,
+                        "alarmed_episodes": t.alarmed_episodes.load(Ordering::Relaxed),
+                        "detectors": detectors,
                     }),
                 )
             })
             .collect();
         serde_json::json!(tasks)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn an_episode_counts_once_per_detector() {
-        let mut c = AlarmCounts::default();
-        let names = vec![Some("stac_mmd".to_string()), None, None, None, Some("output_variance".to_string())];
-        c.begun(1, "pusht", names.clone(), false);
-        c.begun(2, "pusht", names, true);
-        let mut v = Verdict { alarm_mask: 1, flags: verdict_flags::ALARM, ..Verdict::default() };
-        c.verdict(1, &v);
-        c.verdict(1, &v);
-        v.alarm_mask = 0b10001;
-        c.verdict(1, &v);
-        c.verdict(3, &v); // unknown episode: ignored
-        c.ended(1);
-        c.verdict(1, &v);
-        let j = c.to_json();
-        assert_eq!(j["pusht"]["episodes"], 2);
-        assert_eq!(j["pusht"]["uncalibrated_episodes"], 1);
-        assert_eq!(j["pusht"]["alarmed_episodes"], 1);
-        assert_eq!(j["pusht"]["detectors"]["stac_mmd"], 1);
-        assert_eq!(j["pusht"]["detectors"]["output_variance"], 1);
     }
 }

@@ -142,20 +142,22 @@ pub enum Combine {
     And,
 }
 
-/// `[vlm.tasks.NAME]`: per-task overrides of `[vlm]`.
+/// `[vlm.tasks.NAME]` of `sentineld.toml`: per-task overrides of `[vlm]` (the VLM monitor's own
+/// per-task settings are `[tasks.NAME]` of its file, `sentinel_vlm::TaskVlmConfig`).
 #[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct VlmTaskSection {
+pub struct SentineldVlmTaskSection {
     /// Overrides `vlm.combine`.
     pub combine: Option<Combine>,
     /// A folder holding this task's recorded episodes (episode folders directly inside).
     pub references_dir: Option<PathBuf>,
 }
 
-/// `[vlm]`: the VLM task-progress monitor.
+/// `[vlm]` of `sentineld.toml`: whether and how the daemon runs the VLM task-progress monitor
+/// (the monitor's own settings are in the file `config` names, `sentinel_vlm::VlmConfig`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct VlmSection {
+pub struct SentineldVlmSection {
     /// The VLM monitor's configuration file (`docs/vlm.md`; "" none: no VLM monitor).
     pub config: PathBuf,
     /// How the VLM alarm combines with STAC's.
@@ -172,10 +174,10 @@ pub struct VlmSection {
     pub keep_ended: usize,
     /// Per-task overrides.
     #[serde(default)]
-    pub tasks: std::collections::BTreeMap<String, VlmTaskSection>,
+    pub tasks: std::collections::BTreeMap<String, SentineldVlmTaskSection>,
 }
 
-impl VlmSection {
+impl SentineldVlmSection {
     /// The combination rule of `task`.
     pub fn combine_of(&self, task: &str) -> Combine {
         self.tasks.get(task).and_then(|t| t.combine).unwrap_or(self.combine)
@@ -234,7 +236,7 @@ pub struct DaemonConfig {
     /// `[log]`.
     pub log: LogConfig,
     /// `[vlm]`.
-    pub vlm: VlmSection,
+    pub vlm: SentineldVlmSection,
     /// `[metrics]`.
     pub metrics: MetricsConfig,
     /// `[compute]`.
@@ -249,7 +251,7 @@ struct RawConfig {
     tasks: TasksConfig,
     recording: RecordingConfig,
     log: LogConfig,
-    vlm: VlmSection,
+    vlm: SentineldVlmSection,
     metrics: MetricsConfig,
     compute: ComputeConfig,
 }

@@ -12,11 +12,13 @@ use sentinel_core::calibration::{QuantileRule, ThresholdBand};
 use sentinel_core::score::CumulativeScore;
 use sentinel_core::stac::{ChunkBatch, OverlapGeometry, StacError, StacSettings, StacWorkspace};
 use sentinel_core::wire::{
-    CheckHeader, CheckLayout, FrameHeader, MAX_DETECTORS, Verdict, detector, error_code, verdict_flags,
+    CheckHeader, CheckLayout, ErrorCode, FrameHeader, MAX_DETECTORS, Verdict, detector, verdict_flags,
 };
 
 use crate::compute::ComputePool;
-use crate::recorder::Recording;
+use crate::episode_record::EpisodeRecord;
+use crate::recorder::{FramePixels, Recording};
+use crate::refusal::Refusal;
 
 /// A check request as the daemon receives it: header and payload in the client's shared memory.
 pub type CheckRequest = ActiveRequest<ipc::Service, [f32], CheckHeader, Verdict, ()>;
@@ -36,9 +38,6 @@ pub enum PrevBatch {
         executed: bool,
     },
 }
-
-/// How a check was refused: a wire error code and a short message.
-pub type CheckRefusal = (u32, String);
 
 /// What [`EpisodeState::accept`] made of a check that fits the episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,11 +81,13 @@ pub struct EpisodeState {
     /// Recording buffers, when the task is recorded.
     pub recording: Option<Recording>,
     /// The VLM monitor's link, when it watches the episode.
-    pub vlm: Option<crate::vlm_link::EpisodeVlm>,
+    pub vlm: Option<crate::vlm_link::VlmLinkEpisode>,
     /// The verdict sent for query `next_query - 1`, answered again to a resend of that index.
     last_verdict: Verdict,
     /// The check client port of the owner's node seen last (a cheap ownership test per check).
     pub check_origin: Option<UniqueClientId>,
+    /// What the episode has counted (alarms for `STATUS_DETAIL`, its Prometheus series).
+    pub record: EpisodeRecord,
 }
 
 /// Who and what an episode is, from BEGIN.
@@ -121,7 +122,12 @@ pub struct EpisodeScoring {
 
 impl EpisodeState {
     /// A fresh episode; allocates its STAC workspace for `setup.batch` samples.
-    pub fn new(setup: EpisodeSetup, scoring: EpisodeScoring, recording: Option<Recording>) -> Self {
+    pub fn new(
+        setup: EpisodeSetup,
+        scoring: EpisodeScoring,
+        recording: Option<Recording>,
+        record: EpisodeRecord,
+    ) -> Self {
         let EpisodeSetup { id, client, task, geometry, batch, scalar_count } = setup;
         Self {
             id,
@@ -149,6 +155,7 @@ impl EpisodeState {
             vlm: None,
             last_verdict: Verdict::default(),
             check_origin: None,
+            record,
         }
     }
 
@@ -166,15 +173,15 @@ impl EpisodeState {
 
     /// Checks a request's header against the episode (dims, length, order): the next query
     /// (with its layout), or a resend of the last scored one.
-    pub fn accept(&self, header: &CheckHeader, payload_len: usize) -> Result<Accepted, CheckRefusal> {
+    pub fn accept(&self, header: &CheckHeader, payload_len: usize) -> Result<Accepted, Refusal> {
         let (h, a) = (self.geometry.horizon(), self.geometry.action_dim());
         if header.batch as usize != self.batch
             || header.horizon as usize != h
             || header.action_dim as usize != a
             || header.scalar_count as usize != self.scalar_count
         {
-            return Err((
-                error_code::DIMS_MISMATCH,
+            return Err(Refusal::new(
+                ErrorCode::DimsMismatch,
                 format!(
                     "B,h,|A|,S = {},{},{},{}; episode has {},{h},{a},{}",
                     header.batch, header.horizon, header.action_dim, header.scalar_count, self.batch, self.scalar_count
@@ -183,8 +190,8 @@ impl EpisodeState {
         }
         let layout = header.layout();
         if layout.total() != payload_len {
-            return Err((
-                error_code::PAYLOAD_LENGTH,
+            return Err(Refusal::new(
+                ErrorCode::PayloadLength,
                 format!("payload has {payload_len} floats, header announces {}", layout.total()),
             ));
         }
@@ -192,8 +199,8 @@ impl EpisodeState {
             return Ok(Accepted::Resend);
         }
         if header.query_index != self.next_query {
-            return Err((
-                error_code::OUT_OF_ORDER,
+            return Err(Refusal::new(
+                ErrorCode::OutOfOrder,
                 format!("query index {}, expected {}", header.query_index, self.next_query),
             ));
         }
@@ -211,34 +218,33 @@ impl EpisodeState {
     }
 
     /// Scores one accepted query (payload validated finite) into `verdict`.
-    pub fn score(&mut self, layout: &CheckLayout, payload: &[f32], verdict: &mut Verdict) -> Result<(), CheckRefusal> {
+    pub fn score(&mut self, layout: &CheckLayout, payload: &[f32], verdict: &mut Verdict) -> Result<(), Refusal> {
         let geometry = &self.geometry;
         let curr = ChunkBatch::new(layout.batch(payload), self.batch, geometry)
-            .map_err(|e| (error_code::DIMS_MISMATCH, e.to_string()))?;
+            .map_err(|e| Refusal::new(ErrorCode::DimsMismatch, e.to_string()))?;
         let mut mask =
             (1u32 << detector::STAC_MMD) | (1 << detector::STAC_KL_FORWARD) | (1 << detector::STAC_KL_REVERSE);
         mask |= 1 << detector::OUTPUT_VARIANCE;
         let values = &mut verdict.values;
-        let prev: Option<(&[f32], Option<&[f32]>)> = match &self.prev {
-            PrevBatch::None => None,
-            PrevBatch::Held(request) => {
-                let p: &[f32] = request.payload();
-                let l = request.user_header().layout();
-                Some((l.batch(p), l.executed(p)))
-            }
-            PrevBatch::Copied { data, executed } => {
-                let n = layout.batch_len;
-                Some((&data[..n], executed.then(|| &data[n..])))
-            }
-        };
-        if let Some((prev_batch, prev_executed)) = prev {
+        if let Some((prev_batch, prev_executed)) = prev_slices(&self.prev, layout.batch_len) {
             let prev_batch = ChunkBatch::new(prev_batch, self.batch, geometry)
-                .map_err(|e| (error_code::INTERNAL, format!("previous batch: {e}")))?;
+                .map_err(|e| Refusal::new(ErrorCode::Internal, format!("previous batch: {e}")))?;
             let (workspace, settings) = (&mut self.workspace, &self.settings);
-            let d = self.compute.run(|| workspace.distances(prev_batch, curr, settings)).map_err(|e| match e {
-                StacError::NonFinite { .. } => (error_code::NON_FINITE, e.to_string()),
-                e => (error_code::INTERNAL, e.to_string()),
-            })?;
+            // With the previous batch's terms prepared after its verdict (`prepare_next`),
+            // only the terms that need this batch remain; the bits are the same either way.
+            let d = self
+                .compute
+                .run(|| {
+                    if workspace.is_prepared() {
+                        workspace.distances_from_prepared(curr, settings)
+                    } else {
+                        workspace.distances(prev_batch, curr, settings)
+                    }
+                })
+                .map_err(|e| match e {
+                    StacError::NonFinite { .. } => Refusal::new(ErrorCode::NonFinite, e.to_string()),
+                    e => Refusal::new(ErrorCode::Internal, e.to_string()),
+                })?;
             values[detector::STAC_MMD] = d.mmd;
             values[detector::STAC_KL_FORWARD] = d.kl_forward;
             values[detector::STAC_KL_REVERSE] = d.kl_reverse;
@@ -318,6 +324,21 @@ impl EpisodeState {
         (was_held, false)
     }
 
+    /// Off the critical path, once query t's verdict is sent and its batch kept
+    /// ([`EpisodeState::keep_previous`]): precomputes what scoring query t+1 needs from batch t
+    /// alone (STAC's tail terms, [`StacWorkspace::prepare_next`]), so the next check computes
+    /// only the terms that need the new batch. A failure here only means the next check takes
+    /// the full path (which reports any error).
+    pub fn prepare_next(&mut self) {
+        let batch_len = self.batch * self.geometry.chunk_len();
+        let Some((prev, _)) = prev_slices(&self.prev, batch_len) else { return };
+        let Ok(prev) = ChunkBatch::new(prev, self.batch, &self.geometry) else { return };
+        let (workspace, settings) = (&mut self.workspace, &self.settings);
+        if let Err(e) = self.compute.run(|| workspace.prepare_next(prev, settings)) {
+            tracing::debug!(error = %e, "no STAC precompute for the next query (it takes the full path)");
+        }
+    }
+
     /// Lets go of a borrowed previous request (episode end). Returns whether one was held.
     pub fn release_previous(&mut self) -> bool {
         let was_held = self.holds_request();
@@ -325,12 +346,33 @@ impl EpisodeState {
         was_held
     }
 
-    /// Records a frame of the episode when it is recorded.
+    /// Hands a frame of the episode to its VLM monitor and its recording. The frame is copied
+    /// once: into shared ownership when the monitor takes it (the recording keeps a reference
+    /// to the same bytes), else into the recording's block.
     pub fn store_frame(&mut self, header: &FrameHeader, pixels: &[u8]) {
+        let shared = self.vlm.as_ref().and_then(|vlm| vlm.frame(header, pixels));
         if let Some(r) = self.recording.as_mut() {
-            r.push_frame(header.height as usize, header.width as usize, header.channels as usize, header.step, pixels);
+            let pixels = match shared {
+                Some(shared) => FramePixels::Shared(shared),
+                None => FramePixels::Borrowed(pixels),
+            };
+            let (h, w, c) = (header.height as usize, header.width as usize, header.channels as usize);
+            r.push_frame(h, w, c, header.step, pixels);
         }
         self.last_activity = Instant::now();
+    }
+}
+
+/// The previous query's batch and executed chunk (`batch_len` floats of samples), if any.
+fn prev_slices(prev: &PrevBatch, batch_len: usize) -> Option<(&[f32], Option<&[f32]>)> {
+    match prev {
+        PrevBatch::None => None,
+        PrevBatch::Held(request) => {
+            let p: &[f32] = request.payload();
+            let l = request.user_header().layout();
+            Some((l.batch(p), l.executed(p)))
+        }
+        PrevBatch::Copied { data, executed } => Some((&data[..batch_len], executed.then(|| &data[batch_len..]))),
     }
 }
 

@@ -4,9 +4,11 @@
 //!
 //! The daemon's thread only adds to atomics. Every label handle is resolved before the check
 //! path needs it: per task at the first BEGIN of the task (then cached), per episode at BEGIN
-//! (the detector counters of its calibrated detectors), and the handles of checks that name no
-//! known episode at start. A check then costs a hash-map lookup and a few relaxed atomic adds:
-//! no lock, no allocation, and never a wait for a scrape. The compute-time and VLM-latency
+//! (the detector counters of its calibrated detectors, an [`EpisodeMetrics`] kept in the
+//! episode's [`crate::episode_record::EpisodeRecord`]), and the handles of checks that name no
+//! known episode at start. A check then costs a few relaxed atomic adds through the handles of
+//! the episode it names: no lookup of its own, no lock, no allocation, and never a wait for a
+//! scrape. The compute-time and VLM-latency
 //! histograms are this module's [`AtomicHistogram`] (prometheus-client's own takes a mutex).
 //!
 //! What the daemon's thread does not see per event is read when it is cheap: the recorder's
@@ -36,8 +38,8 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::{ConstGauge, Gauge};
 use prometheus_client::metrics::{MetricType, TypedMetric};
 use prometheus_client::registry::Registry;
-use sentinel_core::wire::{ErrorCode, MAX_DETECTORS, Verdict, verdict_flags};
-use sentinel_vlm::VlmEpisode;
+use sentinel_core::wire::{ErrorCode, MAX_DETECTORS, Verdict};
+use sentinel_vlm::VlmEpisodeMonitor;
 
 use crate::config::MetricsConfig;
 use crate::recorder::StatsReader;
@@ -365,37 +367,39 @@ struct TaskHandles {
     aborted: [Counter; ABORT_REASONS.len()],
 }
 
-/// What one open episode counts with.
+/// The series one open episode counts into, resolved at BEGIN ([`Metrics::episode_begun`]);
+/// which alarms are first is decided by its [`crate::episode_record::EpisodeRecord`].
 #[derive(Debug)]
-struct EpisodeHandles {
+pub struct EpisodeMetrics {
     task: Arc<TaskHandles>,
     /// The counter of each verdict slot with a calibrated threshold.
     detectors: [Option<Counter>; MAX_DETECTORS],
-    crossed: u32,
-    alarmed: bool,
-    vlm_alarmed: bool,
 }
 
-impl EpisodeHandles {
-    /// First crossings and first alarms of a scored verdict.
-    fn alarms(&mut self, verdict: &Verdict) {
-        let new = verdict.alarm_mask & !self.crossed;
-        if new != 0 {
-            self.crossed |= new;
-            for (slot, counter) in self.detectors.iter().enumerate() {
-                if new & (1 << slot) != 0
-                    && let Some(c) = counter
-                {
-                    c.inc();
-                }
+impl EpisodeMetrics {
+    /// A check of the episode answered (`verdict.error` its outcome); `scored`: a fresh query
+    /// scored, whose compute time counts.
+    pub fn answered(&self, verdict: &Verdict, scored: bool) {
+        self.task.outcomes[outcome_index(verdict.error)].inc();
+        if scored {
+            self.task.compute.observe(verdict.compute_us * 1e-6);
+        }
+    }
+
+    /// The episode's first crossings `new` (one bit per verdict slot), and whether this verdict
+    /// brought its first combined alarm and its first VLM alarm.
+    pub fn alarms(&self, new: u32, first_alarm: bool, first_vlm_alarm: bool) {
+        for (slot, counter) in self.detectors.iter().enumerate() {
+            if new & (1 << slot) != 0
+                && let Some(c) = counter
+            {
+                c.inc();
             }
         }
-        if verdict.flags & verdict_flags::ALARM != 0 && !self.alarmed {
-            self.alarmed = true;
+        if first_alarm {
             self.task.alarmed.inc();
         }
-        if verdict.flags & verdict_flags::VLM_ALARM != 0 && !self.vlm_alarmed {
-            self.vlm_alarmed = true;
+        if first_vlm_alarm {
             self.task.vlm_alarm.inc();
         }
     }
@@ -404,7 +408,7 @@ impl EpisodeHandles {
 /// A VLM episode whose finished requests are still to be counted.
 struct WatchedVlm {
     id: u64,
-    episode: Arc<VlmEpisode>,
+    episode: Arc<VlmEpisodeMonitor>,
     /// Queries already counted.
     seen: usize,
     ended: bool,
@@ -485,7 +489,6 @@ struct Enabled {
     no_episode: [Counter; OUTCOMES],
     /// Alarm counters by (task label, detector).
     detectors: HashMap<(String, String), Counter>,
-    episodes: HashMap<u64, EpisodeHandles>,
     provider: String,
     vlm: Vec<WatchedVlm>,
     server: Server,
@@ -551,7 +554,6 @@ impl Metrics {
                 overflow: None,
                 no_episode,
                 detectors: HashMap::new(),
-                episodes: HashMap::new(),
                 provider: vlm_provider.unwrap_or_default(),
                 vlm: Vec::new(),
                 server,
@@ -565,16 +567,17 @@ impl Metrics {
     }
 
     /// An episode begun: resolves its task's series (first BEGIN of a task) and a counter for
-    /// each slot with a finite threshold; `vlm` is watched for finished requests.
+    /// each slot with a finite threshold, returned for the episode's record (`None` when the
+    /// endpoint is off); `vlm` is watched for finished requests.
     pub fn episode_begun(
         &mut self,
         id: u64,
         task: &str,
         slot_names: &[Option<String>],
         thresholds: &[f64; MAX_DETECTORS],
-        vlm: Option<Arc<VlmEpisode>>,
-    ) {
-        let Some(m) = &mut self.on else { return };
+        vlm: Option<Arc<VlmEpisodeMonitor>>,
+    ) -> Option<EpisodeMetrics> {
+        let m = self.on.as_mut()?;
         let handles = m.task(task);
         handles.begun.inc();
         let label = m.label_of(task).to_owned();
@@ -590,30 +593,17 @@ impl Metrics {
                 detectors[slot] = Some(counter.clone());
             }
         }
-        m.episodes
-            .insert(id, EpisodeHandles { task: handles, detectors, crossed: 0, alarmed: false, vlm_alarmed: false });
         if let Some(episode) = vlm {
             m.vlm.push(WatchedVlm { id, episode, seen: 0, ended: false });
         }
+        Some(EpisodeMetrics { task: handles, detectors })
     }
 
-    /// A check answered (`verdict.error` its outcome); `scored`: a fresh query scored (not a
-    /// resend, not refused), whose compute time and alarms count. The check path: a lookup and
-    /// atomic adds, nothing else.
-    pub fn check(&mut self, episode_id: u64, verdict: &Verdict, scored: bool) {
-        let Some(m) = &mut self.on else { return };
-        let outcome = outcome_index(verdict.error);
-        match m.episodes.get_mut(&episode_id) {
-            Some(e) => {
-                e.task.outcomes[outcome].inc();
-                if scored {
-                    e.task.compute.observe(verdict.compute_us * 1e-6);
-                    e.alarms(verdict);
-                }
-            }
-            None => {
-                m.no_episode[outcome].inc();
-            }
+    /// A check answered that names no open episode (`verdict.error` its outcome); checks of an
+    /// open episode count through its [`EpisodeMetrics`].
+    pub fn check_without_episode(&self, verdict: &Verdict) {
+        if let Some(m) = &self.on {
+            m.no_episode[outcome_index(verdict.error)].inc();
         }
     }
 
@@ -624,14 +614,21 @@ impl Metrics {
         }
     }
 
-    /// An episode finalised: ended by its client with `success`, or `aborted` for `why` (the
-    /// daemon's words: "client died", "idle timeout", ...).
-    pub fn episode_finalised(&mut self, id: u64, success: Option<bool>, aborted: bool, why: &str) {
+    /// Episode `id` finalised: ended by its client with `success`, or `aborted` for `why` (the
+    /// daemon's words: "client died", "idle timeout", ...); `episode` its handles.
+    pub fn episode_finalised(
+        &mut self,
+        id: u64,
+        episode: Option<EpisodeMetrics>,
+        success: Option<bool>,
+        aborted: bool,
+        why: &str,
+    ) {
         let Some(m) = &mut self.on else { return };
         if let Some(w) = m.vlm.iter_mut().find(|w| w.id == id) {
             w.ended = true;
         }
-        let Some(e) = m.episodes.remove(&id) else { return };
+        let Some(e) = episode else { return };
         if aborted {
             e.task.aborted[abort_reason(why)].inc();
         } else {
@@ -882,15 +879,20 @@ mod tests {
         let mut thresholds = [f64::INFINITY; MAX_DETECTORS];
         thresholds[0] = 1.0;
         thresholds[4] = 1.0;
-        for id in 0..80u64 {
-            m.episode_begun(id, &format!("task{id}"), &names, &thresholds, None);
-        }
+        let mut status = crate::alarm_counts::AlarmCounts::default();
+        let mut episodes: Vec<crate::episode_record::EpisodeRecord> = (0..80u64)
+            .map(|id| {
+                let task = format!("task{id}");
+                let metrics = m.episode_begun(id, &task, &names, &thresholds, None);
+                crate::episode_record::EpisodeRecord::new(status.begun(&task, &names, false), metrics)
+            })
+            .collect();
         let mut verdict = Verdict { compute_us: 420.0, ..Verdict::default() };
         let checks = 400_000u64;
         let start = std::time::Instant::now();
         for i in 0..checks {
             verdict.alarm_mask = ((i / 80) % 2) as u32;
-            m.check(i % 80, std::hint::black_box(&verdict), true);
+            episodes[(i % 80) as usize].answered(std::hint::black_box(&verdict), true);
         }
         let per_check = start.elapsed().as_secs_f64() / checks as f64;
         use std::io::{Read, Write};
@@ -907,7 +909,7 @@ mod tests {
         assert!(text.contains("sentinel_alarms_total{task=\"task0\",detector=\"stac_mmd\"} 1\n"));
         assert!(!text.contains("task79"));
         eprintln!(
-            "metrics: {:.0} ns per check (outcome, histogram, alarm check); a scrape of 65 tasks: {} KiB, {:.2} ms",
+            "metrics: {:.0} ns per check (outcome, histogram, alarm check, status counts); a scrape of 65 tasks: {} KiB, {:.2} ms",
             per_check * 1e9,
             text.len() / 1024,
             scrape * 1e3

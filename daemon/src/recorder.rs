@@ -20,7 +20,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime};
 
 use sentinel_core::episode::{EpisodeMeta, EpisodeWriter, META_FILE};
-use sentinel_vlm::VlmEpisode;
+use sentinel_vlm::VlmEpisodeMonitor;
 
 use crate::config::RecordingConfig;
 
@@ -31,12 +31,13 @@ const VLM_POLL: Duration = Duration::from_millis(50);
 /// How often retention by age is applied when nothing else happens.
 const AGE_SWEEP: Duration = Duration::from_secs(10);
 
-/// The VLM answers to save with an episode: its handle, and until when to wait for a query in flight.
-pub struct VlmAnswers {
+/// The VLM answers the recorder saves with an episode (`vlm.json`): the monitor's handle, and
+/// until when to wait for a query in flight. (Clients read answers as `sentinel_client::VlmAnswers`.)
+pub struct RecordedVlmAnswers {
     /// The task.
     pub task: String,
     /// The ended VLM episode.
-    pub episode: Arc<VlmEpisode>,
+    pub episode: Arc<VlmEpisodeMonitor>,
     /// Write without the query in flight after this.
     pub wait_until: Instant,
 }
@@ -96,6 +97,31 @@ impl RecordingLayout {
     }
 }
 
+/// A frame's pixels as [`Recording::push_frame`] gets them.
+#[derive(Debug)]
+pub enum FramePixels<'a> {
+    /// Borrowed from the client's shared memory: copied into the recording's block.
+    Borrowed(&'a [u8]),
+    /// Already copied once into shared ownership (for the VLM monitor's frame window): the
+    /// block keeps a reference, and the frame is not copied again.
+    Shared(Arc<[u8]>),
+}
+
+impl FramePixels<'_> {
+    /// Bytes of the frame.
+    pub fn len(&self) -> usize {
+        match self {
+            FramePixels::Borrowed(p) => p.len(),
+            FramePixels::Shared(p) => p.len(),
+        }
+    }
+
+    /// Whether the frame has no bytes.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 /// Queries (and frames) on their way to the disk.
 #[derive(Debug, Default)]
 struct Block {
@@ -107,7 +133,13 @@ struct Block {
     scalars: Vec<f32>,
     frame_height: usize,
     frame_width: usize,
+    /// Frames copied into the block, one after the other.
     pixels: Vec<u8>,
+    /// Frames shared with the VLM monitor (not copied again), in order; a block holds frames
+    /// of one kind only (see [`FramePixels`]).
+    shared_pixels: Vec<Arc<[u8]>>,
+    /// Bytes of `shared_pixels`.
+    shared_bytes: usize,
     frame_steps: Vec<i64>,
 }
 
@@ -128,7 +160,14 @@ impl Block {
         self.executed_complete = true;
         self.scalars.clear();
         self.pixels.clear();
+        self.shared_pixels.clear();
+        self.shared_bytes = 0;
         self.frame_steps.clear();
+    }
+
+    /// Frame bytes the block holds (copied or shared).
+    fn frame_bytes(&self) -> usize {
+        self.pixels.len() + self.shared_bytes
     }
 
     fn is_empty(&self) -> bool {
@@ -146,7 +185,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 enum Msg {
     Open { key: u64, dir: PathBuf, meta: Box<EpisodeMeta>, batch: usize, failed: Arc<AtomicBool> },
     Data { key: u64, block: Block, pool: Pool },
-    Finish { key: u64, success: Option<bool>, aborted: bool, failure: Option<String>, vlm: Option<VlmAnswers> },
+    Finish { key: u64, success: Option<bool>, aborted: bool, failure: Option<String>, vlm: Option<RecordedVlmAnswers> },
 }
 
 /// State shared by the daemon thread, the writer and the finisher.
@@ -380,7 +419,9 @@ impl Recording {
     }
 
     /// Appends an RGB frame; frames of another size than the first are skipped (logged).
-    pub fn push_frame(&mut self, height: usize, width: usize, channels: usize, step: u64, pixels: &[u8]) {
+    /// Borrowed pixels are copied into the block (reserved at the block's first frame); shared
+    /// ones are kept by reference, counted against the same frame room.
+    pub fn push_frame(&mut self, height: usize, width: usize, channels: usize, step: u64, pixels: FramePixels<'_>) {
         if self.layout.frame_bytes_per_block == 0 || channels != 3 || self.current.is_none() || self.failed() {
             return;
         }
@@ -392,32 +433,55 @@ impl Recording {
             }
             Some(_) => {}
         }
-        let room = self.layout.frame_bytes_per_block.max(pixels.len());
-        if self.current.as_ref().is_some_and(|b| b.pixels.len() + pixels.len() > room) && !self.flush() {
+        let len = pixels.len();
+        let room = self.layout.frame_bytes_per_block.max(len);
+        if self.current.as_ref().is_some_and(|b| b.frame_bytes() + len > room) && !self.flush() {
             return;
         }
         let Some(block) = self.current.as_mut() else { return };
-        if block.pixels.capacity() < room {
-            let steps = room / pixels.len().max(1) + 1;
-            if block.pixels.try_reserve_exact(room - block.pixels.len()).is_err()
-                || block.frame_steps.try_reserve_exact(steps).is_err()
-            {
-                self.stop(format!("cannot reserve {room} bytes for frames"));
-                return;
-            }
+        let steps = room / len.max(1) + 1;
+        // One kind of frame per block (the daemon sends one kind per episode, shared when the
+        // VLM monitor watches it): a frame of the other kind is stored as the block's kind.
+        let keep_shared = match &pixels {
+            FramePixels::Shared(_) => block.pixels.is_empty(),
+            FramePixels::Borrowed(_) => !block.shared_pixels.is_empty(),
+        };
+        let reserved = if keep_shared {
+            block.shared_pixels.capacity() >= steps
+                || (block.shared_pixels.try_reserve_exact(steps).is_ok()
+                    && block.frame_steps.try_reserve_exact(steps).is_ok())
+        } else {
+            block.pixels.capacity() >= room
+                || (block.pixels.try_reserve_exact(room - block.pixels.len()).is_ok()
+                    && block.frame_steps.try_reserve_exact(steps).is_ok())
+        };
+        if !reserved {
+            self.stop(format!("cannot reserve {room} bytes for frames"));
+            return;
         }
         block.frame_height = height;
         block.frame_width = width;
-        block.pixels.extend_from_slice(pixels);
+        match (pixels, keep_shared) {
+            (FramePixels::Shared(p), true) => {
+                block.shared_bytes += p.len();
+                block.shared_pixels.push(p);
+            }
+            (FramePixels::Borrowed(p), true) => {
+                block.shared_bytes += p.len();
+                block.shared_pixels.push(Arc::from(p));
+            }
+            (FramePixels::Shared(p), false) => block.pixels.extend_from_slice(&p),
+            (FramePixels::Borrowed(p), false) => block.pixels.extend_from_slice(p),
+        }
         block.frame_steps.push(step as i64);
     }
 
     /// Ends the recording with its label; the writer completes it (with `vlm` if given).
-    pub fn finish(mut self, success: Option<bool>, aborted: bool, vlm: Option<VlmAnswers>) {
+    pub fn finish(mut self, success: Option<bool>, aborted: bool, vlm: Option<RecordedVlmAnswers>) {
         self.close(success, aborted, vlm);
     }
 
-    fn close(&mut self, success: Option<bool>, aborted: bool, vlm: Option<VlmAnswers>) {
+    fn close(&mut self, success: Option<bool>, aborted: bool, vlm: Option<RecordedVlmAnswers>) {
         if std::mem::replace(&mut self.finished, true) {
             return;
         }
@@ -600,7 +664,7 @@ struct Open {
 /// An ended episode on its way into place.
 struct Finishing {
     writer: EpisodeWriter,
-    vlm: Option<VlmAnswers>,
+    vlm: Option<RecordedVlmAnswers>,
 }
 
 impl Finishing {
@@ -635,7 +699,14 @@ fn write_loop(receiver: Receiver<Msg>, finisher: Sender<Finishing>, shared: Arc<
                     let executed = block.executed_complete.then_some(&block.executed[..]);
                     let result =
                         w.append_queries(block.queries, &block.actions, executed, &block.scalars).and_then(|()| {
-                            w.append_frames(block.frame_height, block.frame_width, &block.pixels, &block.frame_steps)
+                            let (h, wd) = (block.frame_height, block.frame_width);
+                            if block.shared_pixels.is_empty() {
+                                w.append_frames(h, wd, &block.pixels, &block.frame_steps)
+                            } else {
+                                block.shared_pixels.iter().zip(&block.frame_steps).try_for_each(|(pixels, step)| {
+                                    w.append_frames(h, wd, pixels, std::slice::from_ref(step))
+                                })
+                            }
                         });
                     shared.wrote(w.bytes_written() - before);
                     if let Err(e) = result {
@@ -835,7 +906,7 @@ mod tests {
             }
             let batch = vec![q as f32; 96];
             rec.push_query(&batch, Some(&batch[..12]), &[]);
-            rec.push_frame(2, 2, 3, q, &[q as u8; 12]);
+            rec.push_frame(2, 2, 3, q, FramePixels::Borrowed(&[q as u8; 12]));
         }
         assert!(!rec.failed());
         rec.finish(Some(true), false, None);
@@ -872,5 +943,50 @@ mod tests {
         assert!(stats.last_error.as_deref().is_some_and(|e| e.contains("behind")), "{stats:?}");
         assert_eq!(stats.disk_bytes, dir_bytes(&dir) + dir_bytes(&last), "{stats:?}");
         assert!(stats.bytes_written >= 100 * 4 * (96 + 12), "{stats:?}");
+    }
+
+    #[test]
+    fn shared_frames_are_kept_by_reference_and_recorded_in_order() {
+        let tmp = tempfile::tempdir().unwrap();
+        let config = RecordingConfig {
+            dir: tmp.path().to_path_buf(),
+            tasks: vec!["*".into()],
+            frames: true,
+            queue: 64,
+            buffer_bytes: 16 * 1024,
+            max_total_bytes: 0,
+            max_age_s: 0.0,
+        };
+        let mut recorder = Recorder::start(&config, 4).unwrap();
+        let dir = tmp.path().join("t").join("shared");
+        let mut rec = recorder.open(1, dir.clone(), EpisodeMeta::new("t", 4, 2, 3, 10.0), 8).unwrap();
+        // 2 KiB of frames per block (21 frames of 4 x 8 x 3 bytes): 60 frames span several blocks.
+        let frames: Vec<Arc<[u8]>> = (0..60u8).map(|q| Arc::from(vec![q; 96])).collect();
+        for q in 0..30usize {
+            // Paced like a policy: a free block is there whenever the current one is full.
+            while lock(&rec.pool).is_empty() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            rec.push_query(&[q as f32; 96], None, &[]);
+            for i in [2 * q, 2 * q + 1] {
+                if i == 7 {
+                    // A borrowed frame in an episode of shared ones is kept as shared too.
+                    rec.push_frame(4, 8, 3, i as u64, FramePixels::Borrowed(&frames[i][..]));
+                    continue;
+                }
+                rec.push_frame(4, 8, 3, i as u64, FramePixels::Shared(frames[i].clone()));
+                let kept = rec.current.as_ref().and_then(|b| b.shared_pixels.last()).unwrap();
+                assert!(Arc::ptr_eq(kept, &frames[i]), "frame {i} is kept by reference, not copied");
+            }
+        }
+        assert!(!rec.failed());
+        rec.finish(Some(true), false, None);
+        assert_eq!(recorder.shutdown(), 1);
+        let ep = sentinel_core::episode::Episode::load(&dir).unwrap();
+        let f = ep.frames.as_ref().unwrap();
+        assert_eq!((f.height, f.width, f.steps.len()), (4, 8, 60));
+        assert_eq!(f.steps, (0..60).collect::<Vec<i64>>());
+        let want: Vec<u8> = (0..60u8).flat_map(|q| [q; 96]).collect();
+        assert_eq!(f.pixels, want);
     }
 }

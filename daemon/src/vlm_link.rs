@@ -10,10 +10,11 @@ use std::sync::Arc;
 use sentinel_core::vlm::{VlmRecord, VlmReply};
 use sentinel_core::wire::{FrameHeader, Verdict, error_code, verdict_flags};
 use sentinel_vlm::{
-    EpisodeInfo, Frame, ReferenceFrames, VlmConfig, VlmEpisode, VlmError, VlmMonitor, references_from_recordings,
+    EpisodeInfo, Frame, ReferenceFrames, VlmConfig, VlmEpisodeMonitor, VlmError, VlmMonitor, references_from_recordings,
 };
 
-use crate::config::{Combine, VlmSection};
+use crate::config::{Combine, SentineldVlmSection};
+use crate::refusal::Refusal;
 
 /// Why the VLM monitor could not start.
 #[derive(Debug, thiserror::Error)]
@@ -31,15 +32,16 @@ pub enum VlmStartError {
 /// The daemon's VLM monitor and what it shares between episodes.
 pub struct VlmHub {
     monitor: VlmMonitor,
-    section: VlmSection,
+    section: SentineldVlmSection,
     references: HashMap<String, Arc<ReferenceFrames>>,
-    ended: VecDeque<(u64, String, Arc<VlmEpisode>)>,
+    ended: VecDeque<(u64, String, Arc<VlmEpisodeMonitor>)>,
 }
 
-/// One episode's link to the monitor.
-pub struct EpisodeVlm {
+/// The daemon's side of one watched episode: the monitor's handle for it and how its verdicts
+/// combine the VLM's alarm with STAC's.
+pub struct VlmLinkEpisode {
     /// The monitor's episode handle (shared with the recorder and the ended-episodes list).
-    pub episode: Arc<VlmEpisode>,
+    pub episode: Arc<VlmEpisodeMonitor>,
     combine: Combine,
     k: u64,
 }
@@ -47,7 +49,7 @@ pub struct EpisodeVlm {
 impl VlmHub {
     /// Starts the monitor when `section.config` names a file (reads the file and the API key
     /// variable it names), and reads the reference frames of every task whose prompts need them.
-    pub fn start(section: &VlmSection, recording_dir: Option<&Path>) -> Result<Option<VlmHub>, VlmStartError> {
+    pub fn start(section: &SentineldVlmSection, recording_dir: Option<&Path>) -> Result<Option<VlmHub>, VlmStartError> {
         let Some(path) = crate::config::optional_dir(&section.config) else { return Ok(None) };
         let err = |source| VlmStartError::Monitor { path: path.to_path_buf(), source };
         let config = VlmConfig::load(path).map_err(err)?;
@@ -72,7 +74,7 @@ impl VlmHub {
         time_limit_s: Option<f64>,
         rate_hz: f64,
         k: usize,
-    ) -> Result<EpisodeVlm, VlmError> {
+    ) -> Result<VlmLinkEpisode, VlmError> {
         let info = EpisodeInfo {
             task: task.to_owned(),
             description: description.to_owned(),
@@ -82,11 +84,11 @@ impl VlmHub {
             references: self.references.get(task).cloned().unwrap_or_default(),
         };
         let episode = self.monitor.begin(info)?;
-        Ok(EpisodeVlm { episode: Arc::new(episode), combine: self.section.combine_of(task), k: k as u64 })
+        Ok(VlmLinkEpisode { episode: Arc::new(episode), combine: self.section.combine_of(task), k: k as u64 })
     }
 
     /// Remembers an ended episode so clients can still fetch its answers.
-    pub fn ended(&mut self, id: u64, task: &str, episode: Arc<VlmEpisode>) {
+    pub fn ended(&mut self, id: u64, task: &str, episode: Arc<VlmEpisodeMonitor>) {
         if self.section.keep_ended == 0 {
             return;
         }
@@ -97,7 +99,7 @@ impl VlmHub {
     }
 
     /// An ended episode's task and handle, if still kept.
-    pub fn ended_episode(&self, id: u64) -> Option<(&str, &VlmEpisode)> {
+    pub fn ended_episode(&self, id: u64) -> Option<(&str, &VlmEpisodeMonitor)> {
         self.ended.iter().rev().find(|(e, _, _)| *e == id).map(|(_, task, e)| (task.as_str(), &**e))
     }
 
@@ -127,23 +129,25 @@ impl VlmHub {
     }
 }
 
-impl EpisodeVlm {
-    /// Hands an RGB frame to the monitor (shared, not copied again; other channel counts are
-    /// not for the VLM).
-    pub fn frame(&self, header: &FrameHeader, pixels: &[u8]) {
+impl VlmLinkEpisode {
+    /// Hands an RGB frame to the monitor: its pixels are copied once, out of the client's
+    /// shared memory into shared ownership, and returned so that the recording keeps the same
+    /// bytes instead of a copy of its own. `None` for other channel counts (not for the VLM,
+    /// nor recorded).
+    pub fn frame(&self, header: &FrameHeader, pixels: &[u8]) -> Option<Arc<[u8]>> {
         if header.channels != 3 {
-            return;
+            return None;
         }
-        let frame = match Frame::new(header.height as usize, header.width as usize, pixels) {
-            Ok(f) => f,
-            Err(e) => {
-                tracing::debug!(error = %e, "frame not for the VLM");
-                return;
+        let shared: Arc<[u8]> = Arc::from(pixels);
+        match Frame::new(header.height as usize, header.width as usize, shared.clone()) {
+            Ok(frame) => {
+                if let Err(e) = self.episode.frame(header.step as i64, frame) {
+                    tracing::debug!(error = %e, "frame not for the VLM");
+                }
             }
-        };
-        if let Err(e) = self.episode.frame(header.step as i64, frame) {
-            tracing::debug!(error = %e, "frame not for the VLM");
+            Err(e) => tracing::debug!(error = %e, "frame not for the VLM"),
         }
+        Some(shared)
     }
 
     /// At a scored check: lets the schedule fire (query `q` is environment step `q * k`) and fills
@@ -172,17 +176,19 @@ impl EpisodeVlm {
 }
 
 /// The record of an episode's answers so far.
-pub fn record_of(task: &str, episode: &VlmEpisode) -> VlmRecord {
+pub fn record_of(task: &str, episode: &VlmEpisodeMonitor) -> VlmRecord {
     VlmRecord::new(task, episode.status(), episode.answers())
 }
 
 /// The JSON answer to a `VLM_ANSWERS` request.
-pub fn reply(episode_id: u64, found: Result<(&str, &VlmEpisode, bool), (u32, String)>) -> Vec<u8> {
+pub fn reply(episode_id: u64, found: Result<(&str, &VlmEpisodeMonitor, bool), Refusal>) -> Vec<u8> {
     let reply = match found {
         Ok((task, episode, open)) => {
             VlmReply { error: 0, message: String::new(), episode_id, open, record: Some(record_of(task, episode)) }
         }
-        Err((error, message)) => VlmReply { error, message, episode_id, open: false, record: None },
+        Err(refusal) => {
+            VlmReply { error: refusal.wire_code(), message: refusal.message, episode_id, open: false, record: None }
+        }
     };
     serde_json::to_vec(&reply).unwrap_or_else(|e| {
         format!(
@@ -196,7 +202,7 @@ pub fn reply(episode_id: u64, found: Result<(&str, &VlmEpisode, bool), (u32, Str
 /// Reference frames of every task whose prompts need them, from its recorded successful episodes.
 fn load_references(
     config: &VlmConfig,
-    section: &VlmSection,
+    section: &SentineldVlmSection,
     recording_dir: Option<&Path>,
 ) -> HashMap<String, Arc<ReferenceFrames>> {
     let needs = |task: &str| {

@@ -12,7 +12,10 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::time::Duration;
 
-use common::{DaemonProcess, recorded_episodes, test_batch, unique_prefix, wait_until};
+use common::{
+    DaemonProcess, check_until, openai_vlm_toml, recorded_episodes, test_batch, unique_prefix, vlm_episode_spec,
+    wait_until,
+};
 use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor, StatusDetail, query_status_detail};
 use sentinel_core::calibration::{CALIBRATION_FORMAT, CalibrationFile, seal};
 
@@ -192,38 +195,25 @@ fn an_echoed_api_key_is_written_nowhere() {
     let server = mock::MockServer::start(mock::Expect::new(mock::Api::OpenAi, MODEL, Some(KEY)), |_| {
         mock::Reply::Answer(mock::answer(&format!("Your key {KEY} works.\n**Overall assessment:** failure")))
     });
-    let dir = tempfile::tempdir().unwrap();
-    std::fs::create_dir_all(dir.path().join("cal")).unwrap();
-    let vlm_path = dir.path().join("vlm.toml");
-    std::fs::write(
-        &vlm_path,
-        format!(
-            "[provider]\nkind = \"openai_compatible\"\nbase_url = \"{}\"\nmodel = \"{MODEL}\"\napi_key_env = \"{var}\"\n\
-             [retry]\ntimeout_s = 30\nretries = 0\n[task]\nschedule = {{ every_seconds = 0.5 }}\ncalls_per_episode = 1\n",
-            server.url("/v1")
-        ),
-    )
-    .unwrap();
-    let extra = format!("[vlm]\nconfig = \"{}\"\n", vlm_path.display());
-    let daemon = DaemonProcess::start_in(unique_prefix("redact"), dir, &extra);
+    let vlm = openai_vlm_toml(
+        &server.url("/v1"),
+        MODEL,
+        &format!("api_key_env = \"{var}\""),
+        "timeout_s = 30\nretries = 0",
+        "schedule = { every_seconds = 0.5 }\ncalls_per_episode = 1",
+    );
+    let daemon = DaemonProcess::start_with_vlm("redact", &vlm, "");
     // Everything the daemon logs about the VLM, answers included.
     let monitor = connect(&daemon.prefix);
-    let spec = EpisodeSpec {
-        description: "push the block".into(),
-        time_limit_s: Some(30.0),
-        rate_hz: Some(10.0),
-        ..EpisodeSpec::new("echo", 16, 8, 8, 2)
-    };
-    let mut episode = monitor.begin(spec).unwrap();
+    let mut episode = monitor.begin(vlm_episode_spec("echo")).unwrap();
     let frame = mock::red_blue_frame();
-    let mut q = 0usize;
-    wait_until(LONG, "the VLM's answer in a verdict", || {
-        episode.frame(q as u64 * 8, frame.height(), frame.width(), 3, frame.pixels()).unwrap();
-        let v = episode.check_slice(&test_batch(7, q, 8, 16, 2, None), None, &[]).unwrap();
-        q += 1;
-        std::thread::sleep(Duration::from_millis(30));
-        v.vlm_status == sentinel_core::wire::vlm_status::FAILURE
-    });
+    check_until(
+        &mut episode,
+        (frame.height(), frame.width(), frame.pixels()),
+        LONG,
+        "the VLM's answer in a verdict",
+        |v| v.vlm_status == sentinel_core::wire::vlm_status::FAILURE,
+    );
     let answers = episode.vlm_answers().unwrap();
     let text = answers.latest_text().unwrap();
     assert!(text.contains("Your key <redacted> works.") && !text.contains(KEY), "{text}");
@@ -240,6 +230,7 @@ fn an_echoed_api_key_is_written_nowhere() {
     let mut daemon = daemon;
     daemon.stop();
     // Every file the daemon wrote: recordings, its log.
+    let vlm_path = daemon.dir.path().join("vlm.toml");
     let mut stack = vec![daemon.dir.path().to_path_buf()];
     let mut files = 0;
     while let Some(p) = stack.pop() {
@@ -282,6 +273,10 @@ fn a_band_calibration_sets_each_querys_threshold() {
     let mut file = calibration("band", 1e9);
     file.threshold = ThresholdKind::Band;
     file.bands = [("stac_mmd".to_string(), band.clone()), ("output_variance".to_string(), wide)].into_iter().collect();
+    // A band file's constant thresholds are its bands' largest values (for people).
+    for (name, band) in &file.bands {
+        file.thresholds.insert(name.clone(), band.max().max(0.0));
+    }
     file.save(&daemon.calibrations().join("band.toml")).unwrap();
     wait_until(LONG, "the band calibration to load", || {
         status(&daemon.prefix).calibrated.iter().any(|c| c.task == "band")

@@ -30,31 +30,20 @@ fn raise_own_limit(needed: u64) -> bool {
 
 /// Starts a daemon whose `RLIMIT_NOFILE` is `soft`/`hard` from the start.
 fn start_limited(name: &str, soft: u64, hard: u64, extra: &str) -> DaemonProcess {
-    let dir = tempfile::tempdir().unwrap();
-    std::fs::create_dir_all(dir.path().join("cal")).unwrap();
-    let prefix = unique_prefix(name);
-    let config_path = dir.path().join("sentineld.toml");
-    let config = format!(
-        "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\nliveness_ms = 100\n{extra}\n[tasks]\ndir = \"\"\ncalibration_dir = \"{}\"\n[log]\nfilter = \"sentineld=debug\"\n",
-        dir.path().join("cal").display()
-    );
-    std::fs::write(&config_path, config).unwrap();
-    let log_path = dir.path().join("sentineld.log");
-    let log = std::fs::File::create(&log_path).unwrap();
-    let mut command = Command::new(env!("CARGO_BIN_EXE_sentineld"));
-    command.arg("--config").arg(&config_path).stdout(Stdio::null()).stderr(log);
-    // SAFETY: setrlimit is async-signal-safe; nothing else runs between fork and exec.
-    unsafe {
-        command.pre_exec(move || {
-            let r = libc::rlimit { rlim_cur: soft as libc::rlim_t, rlim_max: hard as libc::rlim_t };
-            if libc::setrlimit(libc::RLIMIT_NOFILE, &r) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-    let child = command.spawn().expect("sentineld starts");
-    DaemonProcess { child, prefix, dir, config_path, log_path }
+    // No recording, the default reload period: only descriptors are under test.
+    let extra = format!("{extra}\n[tasks]\nreload_poll_s = 2.0\n[recording]\ndir = \"\"\n");
+    DaemonProcess::start_with(name, &extra, move |command| {
+        // SAFETY: setrlimit is async-signal-safe; nothing else runs between fork and exec.
+        unsafe {
+            command.pre_exec(move || {
+                let r = libc::rlimit { rlim_cur: soft as libc::rlim_t, rlim_max: hard as libc::rlim_t };
+                if libc::setrlimit(libc::RLIMIT_NOFILE, &r) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    })
 }
 
 fn open_fds(pid: i32) -> usize {

@@ -14,10 +14,13 @@ use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
-use common::{DaemonProcess, RawClient, test_batch, unique_prefix, wait_until};
+use common::{
+    DaemonProcess, RawClient, begin_request, check_until, openai_vlm_toml, test_batch, unique_prefix, vlm_episode_spec,
+    wait_until,
+};
 use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
 use sentinel_core::calibration::CalibrationFile;
-use sentinel_core::wire::{CheckHeader, ControlRequest, encode_text, error_code, op};
+use sentinel_core::wire::{CheckHeader, ControlRequest, error_code, op};
 
 const LONG: Duration = Duration::from_secs(30);
 const SHAPE: (usize, usize, usize, usize) = (16, 8, 4, 2); // B, h, k, |A|
@@ -184,16 +187,7 @@ fn a_scrape_counts_what_the_clients_did() {
     // A raw client: 2 good checks, one out of order, one for an unknown episode, then BYE with
     // its episode open (aborted: client_left).
     let raw = RawClient::open(&daemon.prefix);
-    let mut begin = ControlRequest {
-        op: op::BEGIN,
-        horizon: h as u32,
-        exec_horizon: k as u32,
-        batch: b as u32,
-        action_dim: a as u32,
-        ..Default::default()
-    };
-    encode_text(&mut begin.task, "plain");
-    let begun = raw.control(begin);
+    let begun = raw.control(begin_request("plain", h, k, b, a));
     assert_eq!(begun.error, 0);
     for q in 0..2 {
         let v = raw.check(check_header(begun.episode_id, q), &test_batch(5, q as usize, b, h, a, None));
@@ -286,42 +280,29 @@ fn vlm_requests_and_the_vlm_alarm_are_counted() {
     let server = MockServer::start(Expect::new(Api::OpenAi, "metrics-model", None), |_| {
         Reply::Answer(answer("**Overall assessment:** failure"))
     });
-    let dir = tempfile::tempdir().unwrap();
-    std::fs::create_dir_all(dir.path().join("cal")).unwrap();
-    let vlm_path = dir.path().join("vlm.toml");
-    std::fs::write(
-        &vlm_path,
-        format!(
-            "[provider]\nkind = \"openai_compatible\"\nbase_url = \"{}\"\nmodel = \"metrics-model\"\n\
-             [retry]\ntimeout_s = 30\nretries = 0\n[task]\nschedule = {{ every_seconds = 0.5 }}\ncalls_per_episode = 3\n",
-            server.url("/v1")
-        ),
-    )
-    .unwrap();
-    let extra = format!("[metrics]\nlisten = \"127.0.0.1:0\"\n[vlm]\nconfig = \"{}\"\n", vlm_path.display());
-    let daemon = DaemonProcess::start_in(unique_prefix("metrics-vlm"), dir, &extra);
+    let vlm = openai_vlm_toml(
+        &server.url("/v1"),
+        "metrics-model",
+        "",
+        "timeout_s = 30\nretries = 0",
+        "schedule = { every_seconds = 0.5 }\ncalls_per_episode = 3",
+    );
+    let daemon = DaemonProcess::start_with_vlm("metrics-vlm", &vlm, "[metrics]\nlisten = \"127.0.0.1:0\"\n");
     let address = metrics_address(&daemon);
     let monitor = Monitor::connect(ConnectOptions {
         timeout: Duration::from_secs(10),
         ..ConnectOptions::with_prefix(&daemon.prefix)
     })
     .unwrap();
-    let spec = EpisodeSpec {
-        description: "push the block".into(),
-        time_limit_s: Some(30.0),
-        rate_hz: Some(10.0),
-        ..EpisodeSpec::new("vlmtask", 16, 8, 8, 2)
-    };
-    let mut e = monitor.begin(spec).unwrap();
+    let mut e = monitor.begin(vlm_episode_spec("vlmtask")).unwrap();
     let frame = red_blue_frame();
-    let mut q = 0;
-    wait_until(LONG, "the VLM's alarm in a verdict", || {
-        e.frame(q as u64 * 8, frame.height(), frame.width(), 3, frame.pixels()).unwrap();
-        let v = e.check_slice(&test_batch(7, q, 8, 16, 2, None), None, &[]).unwrap();
-        q += 1;
-        std::thread::sleep(Duration::from_millis(20));
-        v.vlm_alarm()
-    });
+    let q = check_until(
+        &mut e,
+        (frame.height(), frame.width(), frame.pixels()),
+        LONG,
+        "the VLM's alarm in a verdict",
+        |v| v.vlm_alarm(),
+    );
     e.end(Some(false)).unwrap();
     // Every query of the episode has landed once none is in flight.
     let mut record = None;

@@ -6,12 +6,14 @@
 //! query is copied into a recording block reserved at BEGIN, full blocks go to the writer
 //! through a preallocated channel and come back through a pool: still nothing of ours.
 
+mod common;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, ServiceNames, Verdict, encode_text, op};
+use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, ServiceNames, Verdict};
 use sentineld::config::DaemonConfig;
 use sentineld::server::{Daemon, SignalFlags};
 
@@ -112,16 +114,8 @@ fn serve_counted_checks(tag: &str, config: &str, queries: u64, pace: Duration) -
     };
 
     let (b, h, k, a) = (64usize, 16usize, 8usize, 2usize);
-    let mut begin = ControlRequest {
-        op: op::BEGIN,
-        horizon: h as u32,
-        exec_horizon: k as u32,
-        batch: b as u32,
-        action_dim: a as u32,
-        ..Default::default()
-    };
+    let mut begin = common::begin_request("noalloc", h, k, b, a);
     begin.set_node_id(node.id().value());
-    encode_text(&mut begin.task, "noalloc");
     let pending = control.send_copy(begin).unwrap();
     daemon.drain();
     let mut episode_id = 0;

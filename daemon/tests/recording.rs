@@ -19,24 +19,11 @@ fn connect(prefix: &str) -> Monitor {
 
 /// A daemon recording into `<dir>/rec` with `recording` TOML lines added to `[recording]`.
 fn start(name: &str, recording: &str) -> DaemonProcess {
-    let dir = tempfile::tempdir().unwrap();
-    let prefix = unique_prefix(name);
-    let config_path = dir.path().join("sentineld.toml");
-    let config = format!(
-        "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\nliveness_ms = 100\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n\
-         [recording]\ndir = \"{}\"\n{recording}\n[log]\nfilter = \"sentineld=debug\"\n",
-        dir.path().join("rec").display()
-    );
-    std::fs::write(&config_path, config).unwrap();
-    let log_path = dir.path().join("sentineld.log");
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_sentineld"))
-        .arg("--config")
-        .arg(&config_path)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(&log_path).unwrap())
-        .spawn()
-        .expect("sentineld starts");
-    DaemonProcess { child, prefix, dir, config_path, log_path }
+    // No calibration folder, the default reload period: only the recording is under test.
+    DaemonProcess::start(
+        name,
+        &format!("[tasks]\ncalibration_dir = \"\"\nreload_poll_s = 2.0\n[recording]\n{recording}\n"),
+    )
 }
 
 /// Bytes of every file under `dir` (recursively).

@@ -26,20 +26,8 @@ fn daemon_with_vlm(
     retry_toml: &str,
     daemon_vlm: &str,
 ) -> DaemonProcess {
-    let dir = tempfile::tempdir().unwrap();
-    std::fs::create_dir_all(dir.path().join("cal")).unwrap();
-    let vlm_path = dir.path().join("vlm.toml");
-    std::fs::write(
-        &vlm_path,
-        format!(
-            "[provider]\nkind = \"openai_compatible\"\nbase_url = \"{}\"\nmodel = \"{MODEL}\"\n\
-             [retry]\n{retry_toml}\n[task]\n{task_toml}\n",
-            server.url("/v1")
-        ),
-    )
-    .unwrap();
-    let extra = format!("[vlm]\nconfig = \"{}\"\n{daemon_vlm}\n", vlm_path.display());
-    DaemonProcess::start_in(common::unique_prefix(name), dir, &extra)
+    let vlm = common::openai_vlm_toml(&server.url("/v1"), MODEL, "", retry_toml, task_toml);
+    DaemonProcess::start_with_vlm(name, &vlm, &format!("[vlm]\n{daemon_vlm}\n"))
 }
 
 fn connect(daemon: &DaemonProcess) -> Monitor {

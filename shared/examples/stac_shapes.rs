@@ -1,6 +1,8 @@
-//! Min-of-N thread-CPU microseconds per STAC query on the shapes and sweeps, interleaved:
+//! Min-of-N wall microseconds per STAC query on the shapes and sweeps, interleaved, on
+//! rayon pools of one thread and of two: the full evaluation (`distances`), its critical path
+//! when the previous batch was prepared in the idle time before the query
+//! (`distances_from_prepared`), and that preparation (`prepare_next`).
 //! `cargo run --release -p sentinel-core --example stac_shapes [-- ROUNDS [sweep]]`.
-//! Uses rayon's global pool (set `RAYON_NUM_THREADS`); with more than one thread the figure is wall time.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -66,12 +68,15 @@ fn main() {
             shapes.push(Shape { name: format!("B256_D{d}"), b: 256, h: 2, k: 1, a: d, kept: None, settings: paper });
         }
     }
+    let pools: Vec<(usize, rayon::ThreadPool)> =
+        [1, 2].iter().map(|&t| (t, rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap())).collect();
     struct Prepared {
         ws: StacWorkspace,
         prev: Vec<f32>,
         curr: Vec<f32>,
         g: OverlapGeometry,
-        best: f64,
+        /// Per pool: best full, critical-path and preparation times.
+        best: Vec<[f64; 3]>,
     }
     let mut prepared: Vec<Prepared> = shapes
         .iter()
@@ -83,23 +88,48 @@ fn main() {
                 prev: data(n, 7, 0.0, s.h * s.a),
                 curr: data(n, 8, 0.1, s.h * s.a),
                 g,
-                best: f64::INFINITY,
+                best: vec![[f64::INFINITY; 3]; pools.len()],
             }
         })
         .collect();
+    let time = |f: &mut dyn FnMut()| {
+        let t = Instant::now();
+        f();
+        t.elapsed().as_secs_f64() * 1e6
+    };
     for _ in 0..rounds {
         for (s, p) in shapes.iter().zip(prepared.iter_mut()) {
             let (pb, cb) = (ChunkBatch::new(&p.prev, s.b, &p.g).unwrap(), ChunkBatch::new(&p.curr, s.b, &p.g).unwrap());
             let reps = (2_000_000 / (s.b * s.b * p.g.dim().max(8))).clamp(1, 200);
-            for _ in 0..reps {
-                let t = Instant::now();
-                black_box(p.ws.distances(pb, cb, &s.settings).unwrap());
-                p.best = p.best.min(t.elapsed().as_secs_f64() * 1e6);
+            for (k, (_, pool)) in pools.iter().enumerate() {
+                let (ws, best) = (&mut p.ws, &mut p.best[k]);
+                pool.install(|| {
+                    for _ in 0..reps {
+                        best[0] = best[0].min(time(&mut || {
+                            black_box(ws.distances(pb, cb, &s.settings).unwrap());
+                        }));
+                        best[2] = best[2].min(time(&mut || ws.prepare_next(pb, &s.settings).unwrap()));
+                        // A preparation serves one query.
+                        best[1] = best[1].min(time(&mut || {
+                            black_box(ws.distances_from_prepared(cb, &s.settings).unwrap());
+                        }));
+                    }
+                });
             }
         }
     }
-    println!("{:<12} {:>5} {:>5} {:>10}", "shape", "B", "D", "min us");
-    for (s, p) in shapes.iter().zip(&prepared) {
-        println!("{:<12} {:>5} {:>5} {:>10.1}", s.name, s.b, p.g.dim(), p.best);
+    print!("{:<12} {:>5} {:>5}", "shape", "B", "D");
+    for (t, _) in &pools {
+        print!(" {:>9} {:>9} {:>6} {:>9}", format!("full t{t}"), format!("crit t{t}"), "crit/f", format!("prep t{t}"));
     }
+    println!();
+    for (s, p) in shapes.iter().zip(&prepared) {
+        print!("{:<12} {:>5} {:>5}", s.name, s.b, p.g.dim());
+        for b in &p.best {
+            print!(" {:>9.1} {:>9.1} {:>6.2} {:>9.1}", b[0], b[1], b[1] / b[0], b[2]);
+        }
+        println!();
+    }
+    println!("(min-of-N wall us per query; full = distances(prev, curr); crit = distances_from_prepared(curr)");
+    println!(" after prepare_next(prev), the daemon's critical path; prep = prepare_next(prev), in the idle time)");
 }

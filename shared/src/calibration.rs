@@ -239,7 +239,8 @@ pub struct CalibrationFile {
     /// The STAC settings the scores were computed with.
     pub stac: TaskStac,
     /// Threshold per detector name: finite and `>= 0`, one for every alarm detector of `stac`.
-    /// With `threshold = "band"`, each band's largest value (for people; alarms use the band).
+    /// With `threshold = "band"`, each band's largest value, floored at 0 (for people; alarms use
+    /// the band; loading checks that it is derived from the band).
     pub thresholds: BTreeMap<String, f64>,
     /// Constant thresholds (default) or per-query bands.
     #[serde(default, skip_serializing_if = "is_constant")]
@@ -524,10 +525,21 @@ impl CalibrationFile {
                     return Err((format!("bands.{name}"), "missing: every calibrated detector needs a band".into()));
                 }
                 for (name, band) in &self.bands {
-                    if !self.thresholds.contains_key(name) {
+                    let Some(&stored) = self.thresholds.get(name) else {
                         return Err((format!("bands.{name}"), "a band of a detector without a threshold".into()));
-                    }
+                    };
                     band.validate().map_err(|(key, problem)| (format!("bands.{name}.{key}"), problem))?;
+                    // The constant beside a band is derived from it (its largest value), so the
+                    // two can never disagree in a file this accepts.
+                    let derived = band.max().max(0.0);
+                    if (stored - derived).abs() > 1e-9 * derived.abs().max(1.0) {
+                        return Err((
+                            format!("thresholds.{name}"),
+                            format!(
+                                "{stored} is not its band's largest value {derived} (a band file's threshold is derived from the band)"
+                            ),
+                        ));
+                    }
                 }
             }
         }
@@ -594,6 +606,29 @@ impl CalibrationFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_band_files_constant_is_derived_from_its_band() {
+        let trajectories: Vec<Vec<f64>> =
+            (0..40).map(|i| vec![0.0, 1.0 + f64::from(i % 7), 2.0 + f64::from(i % 5)]).collect();
+        let refs: Vec<&[f64]> = trajectories.iter().map(Vec::as_slice).collect();
+        let band = ThresholdBand::fit(&refs, 0.05).unwrap();
+        let mut cal = CalibrationFile::constant("t", [("stac_mmd", band.max().max(0.0))]);
+        cal.stac.alarm = vec!["stac_mmd".into()];
+        cal.threshold = ThresholdKind::Band;
+        cal.bands.insert("stac_mmd".into(), band.clone());
+        let back = CalibrationFile::from_toml(&cal.to_toml(), "band.toml").unwrap();
+        assert_eq!(back.threshold("stac_mmd"), Some(band.max().max(0.0)));
+        // A constant that disagrees with the band is refused, naming the key.
+        cal.thresholds.insert("stac_mmd".into(), 1.5 * band.max() + 1.0);
+        match CalibrationFile::from_toml(&cal.to_toml(), "band.toml") {
+            Err(CalibrationError::Invalid { key, problem, .. }) => {
+                assert_eq!(key, "thresholds.stac_mmd");
+                assert!(problem.contains("largest value"), "{problem}");
+            }
+            other => panic!("expected an Invalid error, got {other:?}"),
+        }
+    }
 
     #[test]
     fn conformal_rank_by_hand() {

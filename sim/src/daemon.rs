@@ -1,29 +1,54 @@
-//! Starting a private `sentineld` for the demo and the tests: unique service prefix, its own
-//! temporary config, task settings, calibration and recording folders.
+//! Starting a private `sentineld` for the demo and the tests with `sentinel-launcher`: unique
+//! service prefix, its own temporary config, task settings, calibration and recording folders.
 
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use sentinel_launcher::{Daemon, DaemonConfig, Launch};
+use serde::Serialize;
 
 /// The task name the pusher episodes use.
 pub const TASK: &str = "pusher";
 
+/// `<tasks>/pusher.toml`: the task settings given to the daemon.
+#[derive(Debug, Serialize)]
+struct TaskFile {
+    name: &'static str,
+    h: usize,
+    k: usize,
+    action_dim: usize,
+    rate_hz: f64,
+    batch: usize,
+    stac: TaskStac,
+}
+
+/// `[stac]` of [`TaskFile`].
+#[derive(Debug, Serialize)]
+struct TaskStac {
+    mmd_gamma: &'static str,
+    kde_bandwidth: &'static str,
+    alarm: [&'static str; 1],
+}
+
 /// The per-task settings given to the daemon (`<tasks>/pusher.toml`).
 pub fn task_toml(batch: usize) -> String {
-    format!(
-        "name = \"{TASK}\"\nh = {}\nk = {}\naction_dim = {}\nrate_hz = 10.0\nbatch = {batch}\n\n[stac]\nmmd_gamma = \"median\"\nkde_bandwidth = \"max_eig\"\nalarm = [\"stac_mmd\"]\n",
-        crate::policy::HORIZON,
-        crate::policy::EXEC_HORIZON,
-        crate::policy::ACTION_DIM
-    )
+    let file = TaskFile {
+        name: TASK,
+        h: crate::policy::HORIZON,
+        k: crate::policy::EXEC_HORIZON,
+        action_dim: crate::policy::ACTION_DIM,
+        rate_hz: 10.0,
+        batch,
+        stac: TaskStac { mmd_gamma: "median", kde_bandwidth: "max_eig", alarm: ["stac_mmd"] },
+    };
+    toml::to_string(&file).expect("the task settings serialise")
 }
 
 /// A `sentineld` child process; SIGTERM and wait on drop.
 pub struct DaemonProcess {
-    child: Child,
+    /// The process; declared first, so it is stopped before the folders are removed.
+    daemon: Daemon,
     /// Its service prefix.
     pub prefix: String,
     /// Its folders (config, tasks, calibration, recordings, log).
@@ -39,13 +64,13 @@ pub struct DaemonProcess {
 impl DaemonProcess {
     /// Starts a daemon serving a fresh prefix for the pusher task with `batch` samples per
     /// query, recording into `recording`, with the VLM monitor of `vlm_config` when given.
-    /// Uses the `sentineld` binary next to this executable (or `$SENTINELD`, or on PATH);
-    /// without one, runs the same daemon code in a `sentinel-sim daemon` child (this
-    /// executable when it is `sentinel-sim`, else the `sentinel-sim` beside it).
+    /// Runs the `sentineld` binary `$SENTINELD_BIN` names, else the one beside this executable
+    /// (or one folder up, for test executables); without one, an error says what to build.
+    /// The daemon exits with the calling thread (`PR_SET_PDEATHSIG`), so a demo killed by a
+    /// signal leaves no daemon behind.
     pub fn start(batch: usize, recording: &Path, vlm_config: Option<&Path>) -> Result<DaemonProcess> {
         let dir = tempfile::Builder::new().prefix("sentinel-sim-").tempdir().context("creating a temp folder")?;
-        let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) % 1_000_000_000;
-        let prefix = format!("sentinel-sim/{}-{nanos}", std::process::id());
+        let prefix = sentinel_launcher::unique_prefix("sentinel-sim", "demo");
         for sub in ["tasks", "cal"] {
             std::fs::create_dir_all(dir.path().join(sub))?;
         }
@@ -54,54 +79,31 @@ impl DaemonProcess {
         let recording =
             &std::fs::canonicalize(recording).with_context(|| format!("locating {}", recording.display()))?;
         std::fs::write(dir.path().join("tasks").join(format!("{TASK}.toml")), task_toml(batch))?;
-        let mut config = format!(
-            "[service]\nprefix = \"{prefix}\"\ntick_ms = 50\n\n[tasks]\ndir = \"{}\"\ncalibration_dir = \"{}\"\nreload_poll_s = 0.5\n\n[recording]\ndir = \"{}\"\ntasks = [\"{TASK}\"]\n# Frames are published every step but not recorded: 150 kB a frame would make the\n# demo's episodes gigabytes.\nframes = false\n\n[log]\nfilter = \"warn\"\n",
-            dir.path().join("tasks").display(),
-            dir.path().join("cal").display(),
-            recording.display()
-        );
+        let mut config = DaemonConfig::new(prefix.clone());
+        config.service.tick_ms = Some(50);
+        config.tasks.dir = Some(dir.path().join("tasks"));
+        config.tasks.calibration_dir = Some(dir.path().join("cal"));
+        config.tasks.reload_poll_s = Some(0.5);
+        config.recording.dir = Some(recording.clone());
+        config.recording.tasks = Some(vec![TASK.to_owned()]);
+        // Frames are published every step but not recorded: 150 kB a frame would make the
+        // demo's episodes gigabytes.
+        config.recording.frames = Some(false);
+        config.log.filter = Some("warn".into());
         if let Some(vlm) = vlm_config {
             let vlm = std::fs::canonicalize(vlm).with_context(|| format!("VLM config {}", vlm.display()))?;
+            config.vlm.config = Some(vlm);
             // The recorder waits for the answer to a query still in flight at the episode's end.
-            config.push_str(&format!("\n[vlm]\nconfig = {:?}\nanswer_wait_s = 60.0\n", vlm.display().to_string()));
+            config.vlm.answer_wait_s = Some(60.0);
         }
-        let config_path = dir.path().join("sentineld.toml");
-        std::fs::write(&config_path, config)?;
-        let log = std::fs::File::create(dir.path().join("sentineld.log"))?;
-        let (mut cmd, how) = match find_sentineld() {
-            Some(exe) => {
-                let how = format!("{} (pid below)", exe.display());
-                let mut c = Command::new(exe);
-                c.arg("--config").arg(&config_path);
-                (c, how)
-            }
-            None => {
-                let exe = find_sentinel_sim().context(
-                    "no sentineld binary found ($SENTINELD, beside this executable, on PATH) and no sentinel-sim \
-                     to run its code: build one (cargo build --release -p sentineld)",
-                )?;
-                let mut c = Command::new(&exe);
-                c.arg(DAEMON_SUBCOMMAND).arg("--config").arg(&config_path);
-                (c, format!("{} {DAEMON_SUBCOMMAND} (sentineld's code; no sentineld binary found)", exe.display()))
-            }
-        };
-        // SAFETY: prctl is async-signal-safe; it makes the daemon exit with its parent, so a
-        // demo killed by a signal leaves no daemon behind.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-        let child = cmd.stdout(Stdio::null()).stderr(log).spawn().context("starting sentineld")?;
-        Ok(DaemonProcess { child, prefix, dir, recording: recording.to_path_buf(), how, vlm: vlm_config.is_some() })
+        let daemon = Launch::new(config, dir.path()).exit_with_parent(true).spawn()?;
+        let how = format!("{} (pid below)", daemon.binary().display());
+        Ok(DaemonProcess { daemon, prefix, dir, recording: recording.to_path_buf(), how, vlm: vlm_config.is_some() })
     }
 
     /// The daemon's process id.
     pub fn pid(&self) -> u32 {
-        self.child.id()
+        self.daemon.pid()
     }
 
     /// Where calibration files go.
@@ -116,13 +118,12 @@ impl DaemonProcess {
 
     /// Its log so far.
     pub fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.path().join("sentineld.log")).unwrap_or_default()
+        self.daemon.log()
     }
 
     /// Asks the daemon to reload calibrations now (SIGHUP).
     pub fn reload(&self) {
-        // SAFETY: kill(2) on our own child's pid.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGHUP) };
+        self.daemon.signal(libc::SIGHUP);
     }
 
     /// The finished recording of episode `id` (with its VLM answers when the monitor is on:
@@ -150,69 +151,6 @@ impl DaemonProcess {
 
     /// SIGTERM, then waits (SIGKILL after 10 s).
     pub fn stop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(10);
-            while Instant::now() < deadline {
-                if let Ok(Some(_)) = self.child.try_wait() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
+        self.daemon.stop();
     }
-}
-
-impl Drop for DaemonProcess {
-    fn drop(&mut self) {
-        self.stop();
-    }
-}
-
-/// The hidden `sentinel-sim` subcommand that runs sentineld's code ([`serve`]).
-pub const DAEMON_SUBCOMMAND: &str = "daemon";
-
-/// Runs sentineld's daemon code with the config file `config` until SIGTERM / SIGINT (what
-/// `sentinel-sim daemon --config FILE` does when no `sentineld` binary is found).
-pub fn serve(config: &Path) -> Result<()> {
-    let cfg = sentineld::config::DaemonConfig::load(config).with_context(|| format!("loading {}", config.display()))?;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .or_else(|_| tracing_subscriber::EnvFilter::try_new(&cfg.log.filter))
-        .context("log filter")?;
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
-    let signals = sentineld::server::SignalFlags::install().context("installing signal handlers")?;
-    sentineld::server::run(cfg, signals).context("sentineld")
-}
-
-/// The executable that has the [`DAEMON_SUBCOMMAND`]: this one when it is `sentinel-sim`
-/// (another binary embedding the demo, e.g. `sentinel`, has not), else a `sentinel-sim`
-/// beside it.
-fn find_sentinel_sim() -> Option<PathBuf> {
-    let exe = std::env::current_exe().ok()?;
-    if exe.file_stem().is_some_and(|n| n == "sentinel-sim") {
-        return Some(exe);
-    }
-    let beside = exe.parent()?.join("sentinel-sim");
-    beside.is_file().then_some(beside)
-}
-
-fn find_sentineld() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("SENTINELD") {
-        return Some(PathBuf::from(p));
-    }
-    let exe = std::env::current_exe().ok()?;
-    let mut dirs: Vec<&Path> = Vec::new();
-    if let Some(d) = exe.parent() {
-        dirs.push(d);
-        // Test executables live in target/<profile>/deps.
-        if let Some(up) = d.parent() {
-            dirs.push(up);
-        }
-    }
-    let path_dirs: Vec<PathBuf> =
-        std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect()).unwrap_or_default();
-    dirs.into_iter().map(Path::to_path_buf).chain(path_dirs).map(|d| d.join("sentineld")).find(|p| p.is_file())
 }

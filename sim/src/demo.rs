@@ -248,7 +248,7 @@ pub fn run_config(cfg: &DemoConfig) -> Result<DemoOutcome> {
             }
             let rec = daemon.recording_of(r.episode_id, Duration::from_secs(20))?;
             let dir = evaluation::move_recording(&rec, &episodes_dir.join(split.name()))?;
-            if let Some(note) = strips.offer(&cfg.out, &r, &rollout.frames)? {
+            for note in strips.offer(&cfg.out, &r, &rollout.frames)? {
                 progress.println(&note);
             }
             test_dirs.push((split.name().to_string(), dir));

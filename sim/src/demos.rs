@@ -38,7 +38,7 @@ pub fn noisy_expert_episode(env: &mut PusherEnv, split: Split, seed: u64, noise:
     let (start, side) = split.start(seed);
     env.reset(&start);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xda27_0000);
-    let mut expert = Expert::new(side, env.params().object_radius);
+    let mut expert = Expert::new(side, env.params().object_radius, env.params().goal);
     let mut states = Vec::new();
     let mut actions = Vec::new();
     let mut jitter = [0f32; 2];

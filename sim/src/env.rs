@@ -6,7 +6,7 @@ use std::rc::Rc;
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
-use crate::model::{self, FRAME_SIZE, GOAL, GOAL_RADIUS, ModelParams, SUBSTEPS};
+use crate::model::{self, FRAME_SIZE, GOAL_RADIUS, ModelParams, SUBSTEPS};
 
 /// Positions of the pusher and the object `[px, py, ox, oy]` (m).
 pub type State = [f64; 4];
@@ -93,8 +93,8 @@ impl PusherEnv {
 
     /// Distance of the object's centre from the goal's (m).
     pub fn goal_distance(&self) -> f64 {
-        let s = self.state();
-        (s[2] - GOAL[0]).hypot(s[3] - GOAL[1])
+        let (s, g) = (self.state(), self.params.goal);
+        (s[2] - g[0]).hypot(s[3] - g[1])
     }
 
     /// The success test: the object's centre lies in the goal region.

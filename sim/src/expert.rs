@@ -2,7 +2,7 @@
 //! start (left or right, 50/50, so the demonstrations are bimodal), then to the goal.
 
 use crate::env::State;
-use crate::model::{GOAL, PUSHER_RADIUS};
+use crate::model::PUSHER_RADIUS;
 
 /// Furthest the expert moves the pusher target from the pusher per control step (m).
 const MAX_STEP: f64 = 0.035;
@@ -34,13 +34,14 @@ impl Side {
 pub struct Expert {
     side: Side,
     object_radius: f64,
+    goal: [f64; 2],
     waypoint: usize,
 }
 
 impl Expert {
-    /// An expert going around `side`, for an object of `object_radius`.
-    pub fn new(side: Side, object_radius: f64) -> Self {
-        Self { side, object_radius, waypoint: 0 }
+    /// An expert going around `side` to `goal`, for an object of `object_radius`.
+    pub fn new(side: Side, object_radius: f64, goal: [f64; 2]) -> Self {
+        Self { side, object_radius, goal, waypoint: 0 }
     }
 
     /// The side it goes around.
@@ -51,7 +52,7 @@ impl Expert {
     /// The object's waypoints: beside the obstacle below it, beside it above it, the goal.
     fn waypoints(&self) -> [[f64; 2]; 3] {
         let s = self.side.sign();
-        [[s * 0.27, -0.12], [s * 0.27, 0.06], GOAL]
+        [[s * 0.27, -0.12], [s * 0.27, 0.06], self.goal]
     }
 
     /// The pusher target for the next control step.

@@ -2,6 +2,7 @@
 //! scripted expert, a DDPM diffusion policy in candle, distribution shifts, rollouts through
 //! `sentineld`, and the end-to-end demo.
 
+pub mod budget;
 pub mod daemon;
 pub mod demo;
 pub mod demos;

@@ -4,8 +4,7 @@
 //! - `sentinel-sim train --seed S`: trains the diffusion policy on expert demonstrations;
 //! - `sentinel-sim policy`: the trained policy's success rate per split (no daemon);
 //! - `sentinel-sim expert`: the scripted expert's success rate per split;
-//! - `sentinel-sim daemon --config FILE`: runs sentineld's code (used when no `sentineld`
-//!   binary is found).
+//! - `sentinel-sim budget --from DIR`: the sample-budget study on a demo run's recordings;
 //!
 //! The demo's options and entry point live in the library (`sentinel_sim::demo::DemoArgs`,
 //! `sentinel_sim::demo::run`), so the `sentinel` tool embeds `sentinel demo` with the same
@@ -23,7 +22,7 @@ use sentinel_sim::policy::{CHUNK_LEN, DiffusionPolicy};
 use sentinel_sim::rollout::unwatched_rollout;
 use sentinel_sim::split::Split;
 use sentinel_sim::weights::default_weights;
-use sentinel_sim::{demo, train};
+use sentinel_sim::{budget, demo, train};
 
 /// Sentinel's MuJoCo domain: a planar pusher, a diffusion policy and the end-to-end demo.
 #[derive(Debug, Parser)]
@@ -37,6 +36,9 @@ struct Cli {
 enum Command {
     /// Calibrate on in-distribution rollouts, test under shifts, report detection metrics.
     Demo(demo::DemoArgs),
+    /// STAC's detection quality and cost at smaller sample budgets B, re-scored from a demo
+    /// run's recordings.
+    Budget(budget::BudgetArgs),
     /// Train the diffusion policy on expert demonstrations (deterministic for a seed).
     Train {
         /// Seed of the demonstrations, the initial weights and every draw.
@@ -78,7 +80,7 @@ enum Command {
         /// Samples per query B.
         #[arg(long, default_value_t = 64)]
         batch: usize,
-        /// Only this split (in_distribution, large_object, stuck_object).
+        /// Only this split (in_distribution, large_object, stuck_object, moved_goal).
         #[arg(long)]
         split: Option<String>,
         /// DDIM steps per sample (a divisor of 100).
@@ -90,12 +92,6 @@ enum Command {
         /// Starts per split.
         #[arg(long, default_value_t = 100)]
         episodes: u64,
-    },
-    /// Run sentineld's daemon code with a config file.
-    #[command(hide = true)]
-    Daemon {
-        #[arg(long)]
-        config: PathBuf,
     },
 }
 
@@ -113,6 +109,9 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(args) => {
             demo::run(&args)?;
+        }
+        Command::Budget(args) => {
+            budget::run(&args)?;
         }
         Command::Train { seed, demos, demo_noise, steps, batch, lr, weights, report } => {
             let weights = match weights {
@@ -180,7 +179,6 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Daemon { config } => sentinel_sim::daemon::serve(&config)?,
     }
     Ok(())
 }

@@ -7,7 +7,7 @@ pub const ARENA_HALF: f64 = 0.5;
 pub const PUSHER_RADIUS: f64 = 0.02;
 /// Radius of the nominal object disc (m).
 pub const OBJECT_RADIUS: f64 = 0.05;
-/// Centre of the goal region (m).
+/// Centre of the goal region the policy was trained on (m).
 pub const GOAL: [f64; 2] = [0.0, 0.3];
 /// Radius of the goal region: success when the object's centre ends inside it (m).
 pub const GOAL_RADIUS: f64 = 0.05;
@@ -31,11 +31,13 @@ pub struct ModelParams {
     pub object_mass: f64,
     /// Viscous damping of the object's slide joints (N s/m): how hard it drags on the table.
     pub object_damping: f64,
+    /// Centre of the goal region (m): drawn on the table, and where success is tested.
+    pub goal: [f64; 2],
 }
 
 impl Default for ModelParams {
     fn default() -> Self {
-        Self { object_radius: OBJECT_RADIUS, object_mass: 0.2, object_damping: 5.0 }
+        Self { object_radius: OBJECT_RADIUS, object_mass: 0.2, object_damping: 5.0, goal: GOAL }
     }
 }
 
@@ -43,8 +45,7 @@ impl Default for ModelParams {
 /// grips the object by friction, every other contact is frictionless (condim 1), and the
 /// object stops when not pushed (the joint damping plays the table's friction).
 pub fn mjcf(params: &ModelParams) -> String {
-    let ModelParams { object_radius: r, object_mass: m, object_damping: d } = *params;
-    let [gx, gy] = GOAL;
+    let ModelParams { object_radius: r, object_mass: m, object_damping: d, goal: [gx, gy] } = *params;
     let [ox, oy] = OBSTACLE_HALF;
     let (pr, f, gr) = (PUSHER_RADIUS, PUSHER_FORCE, GOAL_RADIUS);
     let lim = ARENA_HALF;

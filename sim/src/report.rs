@@ -4,9 +4,15 @@
 use std::path::Path;
 
 use anyhow::{Context, Result, anyhow};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use sentinel_core::calibration::CalibrationFile;
+use sentinel_core::score::Detector;
+use sentinel_plot::{
+    CUMULATIVE_SIZE, CumulativeAxes, Figure, Format, PlotError, cumulative_chart, drawing_error, legend, render,
+    threshold_line,
+};
 use serde_json::Value;
 
 use crate::env::FRAME_BYTES;
@@ -178,6 +184,8 @@ fn curve_colour(split: &str, success: bool) -> RGBColor {
         ("large_object", false) => RGBColor(214, 39, 40),
         ("stuck_object", true) => RGBColor(44, 160, 44),
         ("stuck_object", false) => RGBColor(148, 103, 189),
+        ("moved_goal", true) => RGBColor(188, 189, 34),
+        ("moved_goal", false) => RGBColor(227, 119, 194),
         (_, true) => RGBColor(127, 127, 127),
         (_, false) => RGBColor(140, 86, 75),
     }
@@ -209,42 +217,43 @@ pub fn legend_groups(scored: &[ScoredEpisode]) -> Vec<(String, bool, String)> {
 /// and outcome, with the threshold, and a legend naming each group.
 pub fn plots(dir: &Path, scored: &[ScoredEpisode], cal: &CalibrationFile) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let e = plot_error;
     for det in evaluation::detectors() {
         let path = dir.join(format!("{det}.png"));
-        let root = BitMapBackend::new(&path, (900, 560)).into_drawing_area();
-        root.fill(&WHITE).map_err(e)?;
+        render(&path, Format::Png, CUMULATIVE_SIZE, &DetectorPlot { det, scored, cal })?;
+    }
+    Ok(())
+}
+
+/// One detector's plot of [`plots`].
+struct DetectorPlot<'a> {
+    det: Detector,
+    scored: &'a [ScoredEpisode],
+    cal: &'a CalibrationFile,
+}
+
+impl Figure for DetectorPlot<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotError>
+    where
+        DB::ErrorType: 'static,
+    {
+        let (det, scored, cal) = (&self.det, self.scored, self.cal);
+        let e = drawing_error;
         let curve = |s: &ScoredEpisode| -> Option<Vec<(f64, f64)>> {
-            let v = s.scores.scores.get(&det)?;
+            let v = s.scores.scores.get(det)?;
             Some(v.iter().enumerate().map(|(q, &x)| (q as f64 * s.query_s, x)).collect())
         };
         let curves: Vec<(&ScoredEpisode, Vec<(f64, f64)>)> =
             scored.iter().filter_map(|s| Some((s, curve(s)?))).collect();
         let thr = cal.threshold(&det.to_string()).unwrap_or(f64::INFINITY);
-        let t_max = curves.iter().flat_map(|c| c.1.iter().map(|p| p.0)).fold(1e-9, f64::max);
-        let y_data = curves.iter().flat_map(|c| c.1.iter().map(|p| p.1)).fold(0.0, f64::max);
-        let y_max = if thr.is_finite() { y_data.max(thr) } else { y_data } * 1.08 + 1e-12;
-        let m = evaluation::metrics(scored, &det, cal);
+        let axes = CumulativeAxes::fit(curves.iter().map(|c| &c.1[..]), thr);
+        let m = evaluation::metrics(scored, det, cal);
         let caption = format!(
             "{det}: TPR {} TNR {} (conformal, delta {})",
             m.tpr.map_or("-".into(), |v| format!("{v:.2}")),
             m.tnr.map_or("-".into(), |v| format!("{v:.2}")),
             cal.delta
         );
-        let mut chart = ChartBuilder::on(&root)
-            .caption(caption, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0.0..t_max, 0.0..y_max)
-            .map_err(e)?;
-        chart
-            .configure_mesh()
-            .x_desc("time (s)")
-            .y_desc("cumulative score")
-            .light_line_style(WHITE.mix(0.0))
-            .draw()
-            .map_err(e)?;
+        let mut chart = cumulative_chart(root, &caption, axes)?;
         // Successes first, so failures are drawn on top; each group labelled once.
         for (split, success, label) in legend_groups(scored) {
             let colour = curve_colour(&split, success);
@@ -262,60 +271,49 @@ pub fn plots(dir: &Path, scored: &[ScoredEpisode], cal: &CalibrationFile) -> Res
             }
         }
         if thr.is_finite() {
-            let dashes = (0..60).map(|i| {
-                let (a, b) = (t_max * i as f64 / 60.0, t_max * (i as f64 + 0.5) / 60.0);
-                PathElement::new([(a, thr), (b, thr)], BLACK.stroke_width(2))
-            });
-            chart
-                .draw_series(dashes)
-                .map_err(e)?
-                .label(format!("threshold {}", table::number(Some(thr))))
-                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+            threshold_line(&mut chart, axes.t_max, thr, format!("threshold {}", table::number(Some(thr))))?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 15))
-            .draw()
-            .map_err(e)?;
-        root.present().map_err(e)?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, Some(15))
     }
-    Ok(())
 }
 
 fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plotting: {e:?}")
 }
 
-/// Keeps the first in-distribution success and the first caught failure under a shift (alarm
-/// raised) as frame strips.
+/// Keeps frame strips: the first in-distribution success, the first caught failure under a
+/// shift (alarm raised), and the first rollout of each shift (`frames-<split>.png`, what the
+/// shift looks like, caught or not).
 #[derive(Default)]
 pub struct StripPicker {
     success: bool,
     failure: bool,
+    shifts: Vec<Split>,
 }
 
 /// Frames per strip.
 pub const STRIP_FRAMES: usize = 8;
 
 impl StripPicker {
-    /// Writes `frames-success.png` / `frames-caught-failure.png` from `r`'s frames if still
-    /// wanted; returns the line that says so.
-    pub fn offer(&mut self, out: &Path, r: &RolloutResult, frames: &[u8]) -> Result<Option<String>> {
-        let (want, name) = if r.success && r.split == Split::InDistribution && !self.success {
-            (&mut self.success, "frames-success.png")
-        } else if !r.success && r.first_alarm.is_some() && r.split != Split::InDistribution && !self.failure {
-            (&mut self.failure, "frames-caught-failure.png")
-        } else {
-            return Ok(None);
-        };
+    /// Writes the strips `r`'s frames are still wanted for; returns the lines that say so.
+    pub fn offer(&mut self, out: &Path, r: &RolloutResult, frames: &[u8]) -> Result<Vec<String>> {
         let n = frames.len() / FRAME_BYTES;
+        let mut names = Vec::new();
         if n == 0 {
-            return Ok(None);
+            return Ok(names);
         }
-        let path = out.join(name);
+        if r.success && r.split == Split::InDistribution && !self.success {
+            self.success = true;
+            names.push("frames-success.png".to_string());
+        }
+        if !r.success && r.first_alarm.is_some() && r.split != Split::InDistribution && !self.failure {
+            self.failure = true;
+            names.push("frames-caught-failure.png".to_string());
+        }
+        if r.split != Split::InDistribution && !self.shifts.contains(&r.split) {
+            self.shifts.push(r.split);
+            names.push(format!("frames-{}.png", r.split.name()));
+        }
         let alarm = r.first_alarm.map(|q| (q, alarm_frame(q)));
         let title = format!(
             "{}, seed {}: {}{}",
@@ -328,9 +326,13 @@ impl StripPicker {
             ))
         );
         let cells = strip_cells(n, STRIP_FRAMES, FRAME_STEP_S, alarm.map(|a| a.1));
-        write_strip(&path, frames, &cells, &title)?;
-        *want = true;
-        Ok(Some(format!("  frame strip: {} ({title})", path.display())))
+        let mut notes = Vec::with_capacity(names.len());
+        for name in names {
+            let path = out.join(name);
+            write_strip(&path, frames, &cells, &title)?;
+            notes.push(format!("  frame strip: {} ({title})", path.display()));
+        }
+        Ok(notes)
     }
 
     /// Says which strip could not be made.

@@ -46,7 +46,9 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     assert_eq!(provider.counters.rejected.load(Ordering::Relaxed), 0, "every VLM request was well formed");
     // stderr is not a terminal here: progress is plain lines with counts and rate, no `\r`.
     assert!(!stderr.contains('\r'), "a carriage return in the progress log:\n{stderr}");
-    for phase in ["calibration: ", "in_distribution: 1/1 rollouts", "large_object: 1/1", "stuck_object: 1/1"] {
+    for phase in
+        ["calibration: ", "in_distribution: 1/1 rollouts", "large_object: 1/1", "stuck_object: 1/1", "moved_goal: 1/1"]
+    {
         assert!(stderr.contains(phase) && stderr.contains("rollouts/s"), "no progress line {phase:?}:\n{stderr}");
     }
     // The detector table's columns line up: its header, rules and rows are one width (the
@@ -62,7 +64,7 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     assert!(table[2..].iter().all(|l| l.as_bytes()[tp] == b' ' || l.starts_with('-')), "{}", table.join("\n"));
 
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_path).unwrap()).unwrap();
-    for split in ["in_distribution", "large_object", "stuck_object"] {
+    for split in ["in_distribution", "large_object", "stuck_object", "moved_goal"] {
         assert_eq!(json["splits"][split]["episodes"], 1, "{json}");
         let rate = json["splits"][split]["success_rate"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&rate));
@@ -74,7 +76,7 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
             assert!(d.get(key).is_some(), "{det} lacks {key}: {json}");
         }
         let counted = ["tp", "fp", "tn", "fn"].iter().map(|k| d[k].as_u64().unwrap()).sum::<u64>();
-        assert_eq!(counted, 3, "every test episode is counted once for {det}");
+        assert_eq!(counted, 4, "every test episode is counted once for {det}");
     }
     // The band threshold from the same calibration episodes, beside the constant one; AUROC
     // per detector (null where one outcome is missing).
@@ -85,13 +87,13 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     for det in ["stac_mmd", "stac_kl_forward", "stac_kl_reverse"] {
         let counted =
             ["tp", "fp", "tn", "fn"].iter().map(|k| json["band"]["combined"][det][k].as_u64().unwrap()).sum::<u64>();
-        assert_eq!(counted, 3, "{det} under the band: {json}");
+        assert_eq!(counted, 4, "{det} under the band: {json}");
         assert!(json["detectors"][det].get("auroc").is_some(), "{json}");
     }
     // The daemon recorded every episode; the live alarms agree with the offline re-score.
     assert_eq!(json["live_vs_offline"]["alarms_agree"], json["live_vs_offline"]["episodes"], "{json}");
     assert!(json["live_vs_offline"]["max_terminal_mmd_difference"].as_f64().unwrap() < 1e-6, "{json}");
-    for split in ["calibration", "in_distribution", "large_object", "stuck_object"] {
+    for split in ["calibration", "in_distribution", "large_object", "stuck_object", "moved_goal"] {
         let dir = out.path().join("episodes").join(split);
         let n = std::fs::read_dir(&dir).map(|d| d.count()).unwrap_or(0);
         assert!(n >= 1, "no recorded episode in {}", dir.display());
@@ -102,11 +104,33 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     assert!(episode.executed.is_some(), "executed chunks are recorded");
     assert!(out.path().join("calibration.toml").exists());
     assert!(out.path().join("plots/stac_mmd.png").exists());
-    // The stuck object never reaches the goal: its episode ran past 5 s, the model was asked,
-    // its answer is recorded and the vlm row counts it as caught.
+    // The stuck object and the moved goal are never reached: those episodes ran past 5 s, the
+    // model was asked, its answer is recorded and the vlm row counts them as caught.
     let answered = provider.counters.answered.load(Ordering::Relaxed);
     assert!(answered >= 1, "the VLM was asked at least about the stuck-object episode");
     assert_eq!(provider.counters.received.load(Ordering::Relaxed), answered);
-    assert_eq!(json["vlm"]["episodes"], 3, "{json}");
+    assert_eq!(json["vlm"]["episodes"], 4, "{json}");
     assert_eq!(json["per_split"]["stuck_object"]["vlm"]["tp"], 1, "{json}");
+    assert_eq!(json["per_split"]["moved_goal"]["vlm"]["tp"], 1, "{json}");
+
+    // The sample-budget study on the same recordings: at the recorded B it re-derives the
+    // demo's own stac_mmd metrics; a smaller B is scored on the first samples of each query.
+    let budget = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"))
+        .args(["budget", "--batches", "16,8", "--timed-queries", "2", "--from"])
+        .arg(out.path())
+        .output()
+        .expect("sentinel-sim runs");
+    let stdout = String::from_utf8_lossy(&budget.stdout);
+    assert!(budget.status.success(), "budget failed:\n{stdout}\n{}", String::from_utf8_lossy(&budget.stderr));
+    assert!(stdout.contains("sampling ms/query") && stdout.contains("AUROC"), "{stdout}");
+    let study: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("budget.json")).unwrap()).unwrap();
+    assert_eq!(study["recorded_batch"], 16, "{study}");
+    let rows = study["rows"].as_array().unwrap();
+    assert_eq!(rows.iter().map(|r| r["batch"].as_u64().unwrap()).collect::<Vec<_>>(), [8, 16]);
+    let full = &rows[1]["detectors"]["stac_mmd"]["combined"];
+    for key in ["tp", "fp", "tn", "fn"] {
+        assert_eq!(full[key], json["detectors"]["stac_mmd"][key], "{key}: {study}");
+    }
+    assert!(rows.iter().all(|r| r["sampling_ms_per_query"].as_f64().unwrap() > 0.0), "{study}");
 }

@@ -49,6 +49,21 @@ fn the_stuck_object_does_not_reach_the_goal_even_for_the_expert() {
 }
 
 #[test]
+fn the_moved_goal_is_reachable_for_an_expert_told_where_it_is_and_far_from_the_trained_goal() {
+    use sentinel_sim::model::{GOAL, GOAL_RADIUS};
+    use sentinel_sim::split::MOVED_GOAL;
+    let mut env = PusherEnv::new(Split::MovedGoal.params()).unwrap();
+    assert_eq!(env.params().goal, MOVED_GOAL);
+    // The task is solvable: the scripted expert reaches the moved goal from both sides.
+    let demos: Vec<_> = (0..10).map(|s| expert_episode(&mut env, Split::MovedGoal, s)).collect();
+    assert!(demos.iter().all(|d| d.success), "{:?}", demos.iter().map(|d| d.success).collect::<Vec<_>>());
+    assert!(demos.iter().any(|d| d.side == Side::Left) && demos.iter().any(|d| d.side == Side::Right));
+    // An object left where the policy was trained to push it is not a success there.
+    let apart = (MOVED_GOAL[0] - GOAL[0]).hypot(MOVED_GOAL[1] - GOAL[1]);
+    assert!(apart > 4.0 * GOAL_RADIUS, "the goals are {apart} m apart");
+}
+
+#[test]
 fn rendering_works_headless() {
     let mut env = PusherEnv::new(Split::InDistribution.params()).unwrap();
     let (start, _) = Split::InDistribution.start(1);

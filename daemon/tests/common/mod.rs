@@ -5,73 +5,115 @@
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
+use std::ops::{Deref, DerefMut};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::client::Client;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, ServiceNames, Verdict};
-
-static COUNTER: AtomicUsize = AtomicUsize::new(0);
+use sentinel_launcher::{Daemon, DaemonConfig, Launch};
 
 /// A service prefix no other test (or test run) uses.
 pub fn unique_prefix(name: &str) -> String {
-    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() % 1_000_000_000;
-    format!("sentinel-test/{name}-{}-{}-{nanos}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+    sentinel_launcher::unique_prefix("sentinel-test", name)
 }
 
-/// A running `sentineld`; SIGTERM and wait on drop.
+/// A caller's adjustment of the daemon's command ([`DaemonProcess::start_with`]).
+type Configure = Box<dyn FnOnce(&mut Command)>;
+
+/// A running `sentineld` ([`sentinel_launcher::Daemon`], which it derefs to: `prefix`, `child`,
+/// `signal`, `log`, `stop`) with its folders; SIGTERM and wait on drop.
 pub struct DaemonProcess {
-    pub child: Child,
-    pub prefix: String,
+    /// The process; declared first, so it is stopped before the folders are removed.
+    pub daemon: Daemon,
     pub dir: tempfile::TempDir,
     pub config_path: PathBuf,
     pub log_path: PathBuf,
+}
+
+impl Deref for DaemonProcess {
+    type Target = Daemon;
+    fn deref(&self) -> &Daemon {
+        &self.daemon
+    }
+}
+
+impl DerefMut for DaemonProcess {
+    fn deref_mut(&mut self) -> &mut Daemon {
+        &mut self.daemon
+    }
 }
 
 impl DaemonProcess {
     /// [`DaemonProcess::start`], then waits (up to 10 s) until the daemon serves: a raw client
     /// opens the services without waiting for them.
     pub fn start_serving(tag: &str, extra_config: &str) -> DaemonProcess {
-        let daemon = DaemonProcess::start(tag, extra_config);
-        let options = sentinel_client::ConnectOptions {
-            timeout: Duration::from_secs(10),
-            ..sentinel_client::ConnectOptions::with_prefix(&daemon.prefix)
-        };
-        drop(sentinel_client::Monitor::connect(options).expect("the test daemon serves"));
+        let mut daemon = DaemonProcess::start(tag, extra_config);
+        daemon.daemon.wait_serving(Duration::from_secs(10)).expect("the test daemon serves");
         daemon
     }
 
-    /// Starts a daemon with `extra` TOML appended to a test config (recording into
-    /// `<dir>/rec`, calibrations from `<dir>/cal`).
+    /// Starts a daemon with `extra` TOML added to a test config (recording into `<dir>/rec`,
+    /// calibrations from `<dir>/cal`). `extra` continues the `[service]` table: bare keys set
+    /// service keys, tables after them other sections.
     pub fn start(name: &str, extra: &str) -> DaemonProcess {
         let dir = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(dir.path().join("cal")).unwrap();
         Self::start_in(unique_prefix(name), dir, extra)
     }
 
+    /// Starts a daemon with its own folders whose VLM monitor runs `vlm_toml` (written to
+    /// `<dir>/vlm.toml`, see [`openai_vlm_toml`]); `extra` as for [`DaemonProcess::start`].
+    pub fn start_with_vlm(name: &str, vlm_toml: &str, extra: &str) -> DaemonProcess {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("cal")).unwrap();
+        let vlm_path = dir.path().join("vlm.toml");
+        std::fs::write(&vlm_path, vlm_toml).unwrap();
+        Self::launch(unique_prefix(name), dir, extra, Some(vlm_path), None)
+    }
+
+    /// [`DaemonProcess::start`], with `configure` adjusting the command before the spawn
+    /// (resource limits, environment).
+    pub fn start_with(name: &str, extra: &str, configure: impl FnOnce(&mut Command) + 'static) -> DaemonProcess {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("cal")).unwrap();
+        Self::launch(unique_prefix(name), dir, extra, None, Some(Box::new(configure)))
+    }
+
     /// Starts (or restarts) a daemon for `prefix` using the folders of `dir`.
     pub fn start_in(prefix: String, dir: tempfile::TempDir, extra: &str) -> DaemonProcess {
-        let config_path = dir.path().join("sentineld.toml");
-        let config = format!(
-            "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\nliveness_ms = 100\n{extra}\n[tasks]\ndir = \"\"\ncalibration_dir = \"{}\"\nreload_poll_s = 0.2\n[recording]\ndir = \"{}\"\n[log]\nfilter = \"sentineld=debug\"\n",
-            dir.path().join("cal").display(),
-            dir.path().join("rec").display()
-        );
-        std::fs::write(&config_path, config).unwrap();
-        let log_path = dir.path().join(format!("sentineld-{}.log", COUNTER.fetch_add(1, Ordering::Relaxed)));
-        let log = std::fs::File::create(&log_path).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_sentineld"))
-            .arg("--config")
-            .arg(&config_path)
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .expect("sentineld starts");
-        DaemonProcess { child, prefix, dir, config_path, log_path }
+        Self::launch(prefix, dir, extra, None, None)
+    }
+
+    fn launch(
+        prefix: String,
+        dir: tempfile::TempDir,
+        extra: &str,
+        vlm: Option<PathBuf>,
+        configure: Option<Configure>,
+    ) -> DaemonProcess {
+        let mut config = DaemonConfig::new(prefix);
+        config.vlm.config = vlm;
+        config.service.tick_ms = Some(20);
+        config.service.liveness_ms = Some(100);
+        config.tasks.dir = Some(PathBuf::new());
+        config.tasks.calibration_dir = Some(dir.path().join("cal"));
+        config.tasks.reload_poll_s = Some(0.2);
+        config.recording.dir = Some(dir.path().join("rec"));
+        config.log.filter = Some("sentineld=debug".into());
+        config.merge_toml(&format!("[service]\n{extra}")).expect("the test's extra config is TOML");
+        let mut launch = Launch::new(config, dir.path())
+            .binary(env!("CARGO_BIN_EXE_sentineld"))
+            .log_file(format!("sentineld-{}.log", sentinel_launcher::next_count()));
+        if let Some(configure) = configure {
+            launch = launch.configure(configure);
+        }
+        let daemon = launch.spawn().expect("sentineld starts");
+        let (config_path, log_path) = (daemon.config_path().to_path_buf(), daemon.log_path().to_path_buf());
+        DaemonProcess { daemon, dir, config_path, log_path }
     }
 
     pub fn recordings(&self) -> PathBuf {
@@ -83,46 +125,14 @@ impl DaemonProcess {
     }
 
     pub fn pid(&self) -> i32 {
-        self.child.id() as i32
-    }
-
-    pub fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own child's pid.
-        unsafe { libc::kill(self.pid(), sig) };
-    }
-
-    pub fn log(&self) -> String {
-        std::fs::read_to_string(&self.log_path).unwrap_or_default()
-    }
-
-    /// SIGTERM, then waits for the exit (SIGKILL after 10 s).
-    pub fn stop(&mut self) -> Option<std::process::ExitStatus> {
-        self.signal(libc::SIGTERM);
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                return Some(status);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        None
+        self.daemon.pid() as i32
     }
 
     /// Gives the folders back (after the process ended) for a restart.
     pub fn into_dir(mut self) -> (String, tempfile::TempDir) {
-        let _ = self.child.wait();
+        let _ = self.daemon.child.wait();
         let dir = std::mem::replace(&mut self.dir, tempfile::tempdir().unwrap());
-        (self.prefix.clone(), dir)
-    }
-}
-
-impl Drop for DaemonProcess {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            self.stop();
-        }
+        (self.daemon.prefix.clone(), dir)
     }
 }
 
@@ -141,6 +151,63 @@ impl Drop for Stopped<'_> {
     fn drop(&mut self) {
         self.0.signal(libc::SIGCONT);
     }
+}
+
+/// A BEGIN request of `task` with shape `(h, k, B, |A|)`; node id, pid, rate and time limit
+/// unset.
+pub fn begin_request(task: &str, h: usize, k: usize, b: usize, a: usize) -> ControlRequest {
+    let mut begin = ControlRequest {
+        op: sentinel_core::wire::op::BEGIN,
+        horizon: h as u32,
+        exec_horizon: k as u32,
+        batch: b as u32,
+        action_dim: a as u32,
+        ..Default::default()
+    };
+    sentinel_core::wire::encode_text(&mut begin.task, task);
+    begin
+}
+
+/// A `vlm.toml` asking the OpenAI-compatible server at `base_url` (a test's mock server) for
+/// `model`: `provider` adds keys to `[provider]`; `retry` and `task` are the bodies of `[retry]`
+/// and `[task]`.
+pub fn openai_vlm_toml(base_url: &str, model: &str, provider: &str, retry: &str, task: &str) -> String {
+    format!(
+        "[provider]\nkind = \"openai_compatible\"\nbase_url = \"{base_url}\"\nmodel = \"{model}\"\n{provider}\n\
+         [retry]\n{retry}\n[task]\n{task}\n"
+    )
+}
+
+/// The episode the VLM tests run: `task` described ("push the block"), h = 16, k = 8, B = 8,
+/// |A| = 2, at 10 Hz with a 30 s time limit.
+pub fn vlm_episode_spec(task: &str) -> sentinel_client::EpisodeSpec {
+    sentinel_client::EpisodeSpec {
+        description: "push the block".into(),
+        time_limit_s: Some(30.0),
+        rate_hz: Some(10.0),
+        ..sentinel_client::EpisodeSpec::new(task, 16, 8, 8, 2)
+    }
+}
+
+/// Publishes `frame` (`height`, `width`, RGB pixels) and checks a [`vlm_episode_spec`] batch,
+/// query after query (20 ms apart), until `done` holds for a verdict (up to `timeout`);
+/// returns the number of checks.
+pub fn check_until(
+    episode: &mut sentinel_client::Episode,
+    frame: (usize, usize, &[u8]),
+    timeout: Duration,
+    what: &str,
+    mut done: impl FnMut(&sentinel_client::Verdict) -> bool,
+) -> usize {
+    let mut q = 0usize;
+    wait_until(timeout, what, || {
+        episode.frame(q as u64 * 8, frame.0, frame.1, 3, frame.2).unwrap();
+        let v = episode.check_slice(&test_batch(7, q, 8, 16, 2, None), None, &[]).unwrap();
+        q += 1;
+        std::thread::sleep(Duration::from_millis(20));
+        done(&v)
+    });
+    q
 }
 
 /// Waits until `f` holds (polling), panicking with `what` after `timeout`.

@@ -25,8 +25,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::{ConfigError, VlmError};
 use crate::secret::ApiKey;
 
-/// The whole VLM configuration: where to send queries, how hard to try, how much to spend, and per task
-/// what to ask and when.
+/// The VLM config file (`vlm.toml`, named by `sentineld.toml`'s `vlm.config`): where to send
+/// queries, how hard to try, how much to spend, and per task what to ask and when.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VlmConfig {
@@ -292,7 +292,8 @@ pub enum UnparsablePolicy {
     Ignore,
 }
 
-/// What one task asks, when, and how much it may spend.
+/// `[tasks.NAME]` of the VLM config file (`vlm.toml`): what one task asks, when, and how much it
+/// may spend.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TaskVlmConfig {

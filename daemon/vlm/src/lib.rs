@@ -3,8 +3,8 @@
 //! control loop.
 //!
 //! The daemon embeds one [`VlmMonitor`] (its own tokio runtime threads) and, per episode, a
-//! [`VlmEpisode`] handle whose [`frame`](VlmEpisode::frame), [`tick`](VlmEpisode::tick),
-//! [`status`](VlmEpisode::status) and [`answers`](VlmEpisode::answers) return at once:
+//! [`VlmEpisodeMonitor`] handle whose [`frame`](VlmEpisodeMonitor::frame), [`tick`](VlmEpisodeMonitor::tick),
+//! [`status`](VlmEpisodeMonitor::status) and [`answers`](VlmEpisodeMonitor::answers) return at once:
 //!
 //! ```no_run
 //! use std::sync::Arc;
@@ -59,7 +59,7 @@ pub mod transport;
 pub use config::{ProviderKind, Schedule, TaskVlmConfig, UnparsablePolicy, VlmConfig};
 pub use error::{ConfigError, FrameError, RequestError, VlmError};
 pub use frames::{Frame, StampedFrame};
-pub use monitor::{VlmEpisode, VlmMonitor};
+pub use monitor::{VlmEpisodeMonitor, VlmMonitor};
 pub use offline::{ask_once, ask_once_with_key, references_from_recordings};
 pub use query::{EpisodeInfo, ReferenceFrames};
 pub use secret::ApiKey;

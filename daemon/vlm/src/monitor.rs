@@ -63,7 +63,7 @@ impl VlmMonitor {
     }
 
     /// Starts monitoring an episode. Fails when the episode lacks what the task's prompts need.
-    pub fn begin(&self, info: EpisodeInfo) -> Result<VlmEpisode, VlmError> {
+    pub fn begin(&self, info: EpisodeInfo) -> Result<VlmEpisodeMonitor, VlmError> {
         let task = self.shared.config.task_for(&info.task);
         info.validate(&task)?;
         let stride = info.stride(&task);
@@ -81,7 +81,7 @@ impl VlmMonitor {
             info,
         };
         let runtime = self.runtime.as_ref().expect("runtime lives as long as the monitor").handle().clone();
-        Ok(VlmEpisode { episode: Arc::new(episode), monitor: self.shared.clone(), runtime })
+        Ok(VlmEpisodeMonitor { episode: Arc::new(episode), monitor: self.shared.clone(), runtime })
     }
 }
 
@@ -108,16 +108,21 @@ struct EpisodeShared {
     cache: EncodeCache,
 }
 
-/// One episode's VLM monitoring. All methods return at once; queries run on the monitor's threads.
-pub struct VlmEpisode {
+/// The monitor's side of one episode (the daemon links it to its episode state through
+/// `sentineld::vlm_link::VlmLinkEpisode`). All methods return at once; queries run on the
+/// monitor's threads.
+pub struct VlmEpisodeMonitor {
     episode: Arc<EpisodeShared>,
     monitor: Arc<MonitorShared>,
     runtime: tokio::runtime::Handle,
 }
 
-impl std::fmt::Debug for VlmEpisode {
+impl std::fmt::Debug for VlmEpisodeMonitor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("VlmEpisode").field("task", &self.episode.info.task).field("status", &self.status()).finish()
+        f.debug_struct("VlmEpisodeMonitor")
+            .field("task", &self.episode.info.task)
+            .field("status", &self.status())
+            .finish()
     }
 }
 
@@ -126,7 +131,7 @@ fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-impl VlmEpisode {
+impl VlmEpisodeMonitor {
     /// Hands over the camera frame of environment step `step` (steps must increase). The pixels are
     /// shared, not copied; only frames a video can use are kept (one per nu * k steps and the newest).
     pub fn frame(&self, step: i64, frame: Frame) -> Result<(), FrameError> {
@@ -200,7 +205,7 @@ impl VlmEpisode {
     }
 
     /// Ends the episode: no more queries start and the frames are dropped. A query in flight still
-    /// finishes and lands in [`VlmEpisode::answers`] (watch `status().in_flight`).
+    /// finishes and lands in [`VlmEpisodeMonitor::answers`] (watch `status().in_flight`).
     pub fn end(&self) {
         self.episode.ended.store(true, Ordering::Release);
         lock(&self.episode.frames).clear();
@@ -238,5 +243,5 @@ impl EpisodeShared {
 const _: () = {
     const fn send_sync<T: Send + Sync>() {}
     send_sync::<VlmMonitor>();
-    send_sync::<VlmEpisode>();
+    send_sync::<VlmEpisodeMonitor>();
 };

@@ -8,7 +8,9 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use mock::{Api, Expect, MockServer, Reply, answer, red_blue_frame, wait_for};
-use sentinel_vlm::{ApiKey, EpisodeInfo, ReferenceFrames, VlmConfig, VlmEpisode, VlmError, VlmMonitor, VlmState};
+use sentinel_vlm::{
+    ApiKey, EpisodeInfo, ReferenceFrames, VlmConfig, VlmEpisodeMonitor, VlmError, VlmMonitor, VlmState,
+};
 
 const KEY: &str = "sk-monitor-test-key";
 const LONG: Duration = Duration::from_secs(30);
@@ -24,7 +26,7 @@ fn start_monitor(server: &MockServer, extra: &str) -> VlmMonitor {
 }
 
 /// An episode of 10 s at 10 Hz with k = 5.
-fn begin(monitor: &VlmMonitor) -> VlmEpisode {
+fn begin(monitor: &VlmMonitor) -> VlmEpisodeMonitor {
     monitor
         .begin(EpisodeInfo {
             task: "pusht".into(),
@@ -45,7 +47,7 @@ fn ok_server() -> MockServer {
 
 /// Runs steps 0..=last with a frame and a tick each, letting every started query finish before the
 /// next step (so the schedule, not the one-in-flight rule, decides the count).
-fn run_episode(episode: &VlmEpisode, last: i64) -> Vec<i64> {
+fn run_episode(episode: &VlmEpisodeMonitor, last: i64) -> Vec<i64> {
     let mut fired = Vec::new();
     for step in 0..=last {
         episode.frame(step, red_blue_frame()).unwrap();
@@ -141,7 +143,7 @@ fn global_concurrency_limit_over_episodes() {
         Reply::Delayed(Duration::from_millis(100), Box::new(Reply::Answer(answer("Overall assessment: ok"))))
     });
     let monitor = start_monitor(&server, "[limits]\nmax_concurrent = 2\n[task]\nschedule = \"every_query\"\n");
-    let episodes: Vec<VlmEpisode> = (0..5).map(|_| begin(&monitor)).collect();
+    let episodes: Vec<VlmEpisodeMonitor> = (0..5).map(|_| begin(&monitor)).collect();
     for episode in &episodes {
         episode.frame(0, red_blue_frame()).unwrap();
         assert!(episode.tick(0));
@@ -155,7 +157,7 @@ fn global_concurrency_limit_over_episodes() {
 fn requests_per_minute_limit_over_episodes() {
     let server = ok_server();
     let monitor = start_monitor(&server, "[limits]\nrequests_per_minute = 2\n[task]\nschedule = \"every_query\"\n");
-    let episodes: Vec<VlmEpisode> = (0..3).map(|_| begin(&monitor)).collect();
+    let episodes: Vec<VlmEpisodeMonitor> = (0..3).map(|_| begin(&monitor)).collect();
     for episode in &episodes {
         episode.frame(0, red_blue_frame()).unwrap();
         assert!(episode.tick(0));

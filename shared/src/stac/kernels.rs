@@ -186,6 +186,23 @@ pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
+/// `sum_i (a[i] + off[i])^2` in float64: the squared norm of a row centred on one mean,
+/// measured from another (`off` = first mean - second mean).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
+pub(crate) fn shifted_sq_norm(a: &[f32], off: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut ac = a.chunks_exact(8);
+    let mut oc = off[..a.len()].chunks_exact(8);
+    for (x, o) in (&mut ac).zip(&mut oc) {
+        for l in 0..8 {
+            let v = x[l] as f64 + o[l];
+            acc[l] += v * v;
+        }
+    }
+    let tail: f64 = ac.remainder().iter().zip(oc.remainder()).map(|(&x, &o)| (x as f64 + o) * (x as f64 + o)).sum();
+    acc.iter().sum::<f64>() + tail
+}
+
 /// `sum_i a[i] v[i]` of a float32 and a float64 vector.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 pub(crate) fn dot_f32_f64(a: &[f32], v: &[f64]) -> f64 {
@@ -384,19 +401,21 @@ pub(crate) fn panel_index(d: usize, c: usize, j: usize) -> usize {
     (j / TILE_COLS) * d * TILE_COLS + c * TILE_COLS + j % TILE_COLS
 }
 
-/// One register tile: rows `i0..i0 + R` of the packed `z` (`n x d`, row-major) against the
-/// `W` samples `j0 + off..j0 + off + W` of panel `j0 / TILE_COLS` (`off + W <= TILE_COLS`);
-/// writes `max(n_i + n_j - 2 <z_i, z_j>, 0)` to `out[r * out_stride + off + c]`.
+/// One register tile: rows `i0..i0 + R` of the packed `z` (row-major, `d` floats a row) against
+/// the `W` samples `j0 + off..j0 + off + W` of panel `j0 / TILE_COLS` (`off + W <= TILE_COLS`);
+/// writes `max(n_i + m_j - 2 <z_i, w_j>, 0)` to `out[r * out_stride + off + c]`, `n` the row
+/// norms (indexed like the rows of `z`), `m` the column norms (indexed like the panel samples).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn sq_dist_tile<const R: usize, const W: usize>(
     z: &[f32],
     d: usize,
     i0: usize,
+    row_norms: &[f32],
     panels: &[f32],
     j0: usize,
     off: usize,
-    norms: &[f32],
+    col_norms: &[f32],
     out: &mut [f32],
     out_stride: usize,
 ) {
@@ -412,9 +431,9 @@ fn sq_dist_tile<const R: usize, const W: usize>(
             }
         }
     }
-    let nj = &norms[j0 + off..j0 + off + W];
+    let nj = &col_norms[j0 + off..j0 + off + W];
     for (r, a) in acc.iter().enumerate() {
-        let ni = norms[i0 + r];
+        let ni = row_norms[i0 + r];
         let o = &mut out[r * out_stride + off..r * out_stride + off + W];
         for l in 0..W {
             o[l] = (-2.0f32).mul_add(a[l], ni + nj[l]).max(0.0);
@@ -422,8 +441,9 @@ fn sq_dist_tile<const R: usize, const W: usize>(
     }
 }
 
-/// Squared distances of the rows `i0..i0 + rows` of `z` to the samples `j0..j1` of the
-/// panel-major pack (see [`panel_index`]), through the norm expansion on centred data
+/// Squared distances of the rows `i0..i0 + rows` of `z` (squared norms `row_norms`, indexed
+/// like the rows) to the samples `j0..j1` of the panel-major pack (see [`panel_index`]; squared
+/// norms `col_norms`, indexed like the samples), through the norm expansion on centred data
 /// (accurate there) with register tiles, written to `out` (row stride `out_stride`, sample `j`
 /// at column `j - j0`). `j0` must start a panel; the ragged end is done sample by sample.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
@@ -433,10 +453,11 @@ pub(crate) fn sq_dist_block(
     d: usize,
     i0: usize,
     rows: usize,
+    row_norms: &[f32],
     panels: &[f32],
     j0: usize,
     j1: usize,
-    norms: &[f32],
+    col_norms: &[f32],
     out: &mut [f32],
     out_stride: usize,
 ) {
@@ -452,7 +473,7 @@ pub(crate) fn sq_dist_block(
                 for j in (0..full).step_by(TILE_COLS) {
                     for off in (0..TILE_COLS).step_by($w) {
                         let o = &mut out[i * out_stride + j..];
-                        sq_dist_tile::<$r, $w>(z, d, i0 + i, panels, j0 + j, off, norms, o, out_stride);
+                        sq_dist_tile::<$r, $w>(z, d, i0 + i, row_norms, panels, j0 + j, off, col_norms, o, out_stride);
                     }
                 }
                 i += $r;
@@ -466,7 +487,8 @@ pub(crate) fn sq_dist_block(
     }
     while i < rows {
         for j in (0..full).step_by(TILE_COLS) {
-            sq_dist_tile::<1, 32>(z, d, i0 + i, panels, j0 + j, 0, norms, &mut out[i * out_stride + j..], out_stride);
+            let o = &mut out[i * out_stride + j..];
+            sq_dist_tile::<1, 32>(z, d, i0 + i, row_norms, panels, j0 + j, 0, col_norms, o, out_stride);
         }
         i += 1;
     }
@@ -474,7 +496,7 @@ pub(crate) fn sq_dist_block(
         let zi = &z[(i0 + r) * d..(i0 + r + 1) * d];
         for j in j0 + full..j1 {
             let dot: f32 = (0..d).map(|c| zi[c] * panels[panel_index(d, c, j)]).sum();
-            out[r * out_stride + j - j0] = (norms[i0 + r] + norms[j] - 2.0 * dot).max(0.0);
+            out[r * out_stride + j - j0] = (row_norms[i0 + r] + col_norms[j] - 2.0 * dot).max(0.0);
         }
     }
 }

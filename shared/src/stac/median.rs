@@ -29,12 +29,25 @@ impl PairMedian {
     /// The median over every pair `i < j` of `n` points of the nonzero squared distances,
     /// where `row(i)` holds the distances from point `i` to points `i + 1..n`. `None` when
     /// every distance is zero.
-    pub(crate) fn median<'a>(&mut self, n: usize, row: impl Fn(usize) -> &'a [f32]) -> Option<f64> {
+    ///
+    /// Some of the pairs may come presorted: `filter_row(i)` is the part of `row(i)` still to
+    /// scan (all of it when nothing is presorted), and `presorted` holds the bits of the other
+    /// pairs' nonzero distances in ascending order, `presorted_zeros` the number of their zeros.
+    /// The result is the same exact order statistic however the pairs are split.
+    pub(crate) fn median<'a, 'b>(
+        &mut self,
+        n: usize,
+        row: impl Fn(usize) -> &'a [f32],
+        filter_row: impl Fn(usize) -> &'b [f32],
+        presorted: &[u32],
+        presorted_zeros: usize,
+    ) -> Option<f64> {
         let pairs = n * n.saturating_sub(1) / 2;
+        let part = Presorted { filter_row, values: presorted, zeros: presorted_zeros };
         if pairs > 4 * SAMPLES
             && let Some((lo, hi)) = self.bracket(n, &row)
         {
-            let counts = self.filter(n, &row, lo, hi);
+            let counts = self.filter(n, &part, lo, hi);
             let nonzero = pairs - counts.zeros;
             if nonzero == 0 {
                 return None;
@@ -44,7 +57,7 @@ impl PairMedian {
                 return Some(select_pair(&mut self.window[..counts.inside], r1 - counts.below, r2 - counts.below));
             }
         }
-        let counts = self.filter(n, &row, 1, u32::MAX);
+        let counts = self.filter(n, &part, 1, u32::MAX);
         if counts.inside == 0 {
             return None;
         }
@@ -89,13 +102,63 @@ impl PairMedian {
         Some((lo, *hi))
     }
 
-    fn filter<'a>(&mut self, n: usize, row: &impl Fn(usize) -> &'a [f32], lo: u32, hi: u32) -> WindowCounts {
-        let mut counts = WindowCounts::default();
+    /// Counts zeros and nonzero values below `lo` over all pairs, and gathers those in
+    /// `lo..=hi` (`lo >= 1`) into the window: the presorted ones by two binary searches.
+    fn filter<'b, F: Fn(usize) -> &'b [f32]>(
+        &mut self,
+        n: usize,
+        part: &Presorted<'_, F>,
+        lo: u32,
+        hi: u32,
+    ) -> WindowCounts {
+        let first = part.values.partition_point(|&v| v < lo);
+        let end = part.values.partition_point(|&v| v <= hi);
+        let inside = end.max(first) - first;
+        self.window[..inside].copy_from_slice(&part.values[first..first + inside]);
+        let mut counts = WindowCounts { zeros: part.zeros, below: first, inside };
         for i in 0..n {
-            window_filter(row(i), lo, hi, &mut self.window, &mut counts);
+            window_filter((part.filter_row)(i), lo, hi, &mut self.window, &mut counts);
         }
         counts
     }
+}
+
+/// The split of the pairs given to [`PairMedian::median`].
+struct Presorted<'v, F> {
+    filter_row: F,
+    values: &'v [u32],
+    zeros: usize,
+}
+
+/// Sorts non-negative float bit patterns (sign bit clear) ascending by a least-significant-digit
+/// radix sort: one counting pass for three digits of 11, 10 and 10 bits, then three scatter
+/// passes through `scratch` (at least as long as `values`). Allocates nothing.
+pub(crate) fn radix_sort_bits(values: &mut [u32], scratch: &mut [u32]) {
+    const DIGITS: [(u32, usize); 3] = [(0, 11), (11, 10), (21, 10)];
+    let scratch = &mut scratch[..values.len()];
+    let mut counts = [[0usize; 1 << 11]; 3];
+    for &v in values.iter() {
+        for (c, &(shift, bits)) in counts.iter_mut().zip(&DIGITS) {
+            c[((v >> shift) as usize) & ((1 << bits) - 1)] += 1;
+        }
+    }
+    let (mut src, mut dst) = (values, scratch);
+    for (c, &(shift, bits)) in counts.iter_mut().zip(&DIGITS) {
+        let mut total = 0;
+        for slot in c[..1 << bits].iter_mut() {
+            let n = *slot;
+            *slot = total;
+            total += n;
+        }
+        for &v in src.iter() {
+            let slot = &mut c[((v >> shift) as usize) & ((1 << bits) - 1)];
+            dst[*slot] = v;
+            *slot += 1;
+        }
+        std::mem::swap(&mut src, &mut dst);
+    }
+    // Three passes leave the sorted values in `scratch`: copy them back.
+    dst.copy_from_slice(src);
 }
 
 /// numpy's median from the order statistics at ranks `r1 <= r2` (equal for an odd count).
@@ -145,7 +208,34 @@ mod tests {
             let r = rows(n, seed);
             let flat: Vec<f32> = r.iter().flatten().copied().collect();
             let mut pm = PairMedian::new(n);
-            assert_eq!(pm.median(n, |i| &r[i]), median_by_sorting(&flat), "n = {n}");
+            let want = median_by_sorting(&flat);
+            assert_eq!(pm.median(n, |i| &r[i], |i| &r[i], &[], 0), want, "n = {n}");
+            // The first half of the rows presorted, the rest scanned: the same order statistic.
+            let half = n / 2;
+            let mut sorted: Vec<u32> = r[..half].iter().flatten().filter(|&&v| v > 0.0).map(|v| v.to_bits()).collect();
+            let zeros = r[..half].iter().flatten().filter(|&&v| v == 0.0).count();
+            sorted.sort_unstable();
+            let scan = |i: usize| if i < half { &r[i][..0] } else { &r[i][..] };
+            assert_eq!(pm.median(n, |i| &r[i], scan, &sorted, zeros), want, "n = {n}, presorted");
+        }
+    }
+
+    #[test]
+    fn radix_sort_sorts() {
+        for (len, seed) in [(0usize, 1u64), (1, 2), (37, 3), (5000, 4)] {
+            let mut s = seed;
+            let mut v: Vec<u32> = (0..len)
+                .map(|_| {
+                    s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    // Non-negative floats, ties included.
+                    f32::from_bits(((s >> 33) as u32) & 0x7f7f_ffff).to_bits() & !0xff
+                })
+                .collect();
+            let mut want = v.clone();
+            want.sort_unstable();
+            let mut scratch = vec![0u32; len];
+            radix_sort_bits(&mut v, &mut scratch);
+            assert_eq!(v, want, "len {len}");
         }
     }
 
@@ -153,7 +243,7 @@ mod tests {
     fn all_zero_has_no_median() {
         let r: Vec<Vec<f32>> = (0..300).map(|i| vec![0.0; 299 - i]).collect();
         let mut pm = PairMedian::new(300);
-        assert_eq!(pm.median(300, |i| &r[i]), None);
+        assert_eq!(pm.median(300, |i| &r[i], |i| &r[i], &[], 0), None);
     }
 
     #[test]

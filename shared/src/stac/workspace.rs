@@ -2,7 +2,7 @@
 
 use super::geometry::{ChunkBatch, OverlapGeometry, Side};
 use super::kernels::{self, SAFE_EXPONENT};
-use super::median::PairMedian;
+use super::median::{PairMedian, radix_sort_bits};
 use super::settings::{BandwidthRule, GammaRule, StacSettings};
 use super::spectral::{LanczosBuffers, SymmetricOperator, lambda_max};
 
@@ -41,6 +41,10 @@ pub enum StacError {
         "{side} batch: value {value} at sample {sample}, step {step}, dim {dim} is not finite or exceeds 1e15 in magnitude"
     )]
     NonFinite { side: Side, sample: usize, step: usize, dim: usize, value: f32 },
+    /// [`StacWorkspace::distances_from_prepared`] with no batch prepared by
+    /// [`StacWorkspace::prepare_next`] since the last query was scored.
+    #[error("no previous batch is prepared: call prepare_next with it first")]
+    NotPrepared,
 }
 
 /// Largest magnitude accepted: squared distances of such values still fit in float32.
@@ -48,36 +52,94 @@ const MAX_MAGNITUDE: f32 = 1e15;
 
 /// Every buffer one STAC evaluation needs, allocated once for a geometry and a maximum
 /// batch size, then reused: [`StacWorkspace::distances`] allocates nothing.
+///
+/// A query's work is split in two. What depends on the previous batch alone (its tail packed
+/// and centred on its own mean, the tail-tail squared distances `Dxx`, their nonzero values
+/// sorted for the median, the tail's self-kernel sums when neither kernel scale depends on the
+/// data) is the *prepared tail*; the rest needs the current batch. [`StacWorkspace::distances`]
+/// does both in turn; a caller with idle time between queries (the daemon, after answering
+/// query `t`) calls [`StacWorkspace::prepare_next`] with batch `t` then, and
+/// [`StacWorkspace::distances_from_prepared`] with batch `t + 1` when it comes. Both run the
+/// same code in the same order, so the distances are bit-identical.
 #[derive(Debug, Clone)]
 pub struct StacWorkspace {
     geometry: OverlapGeometry,
     max_batch: usize,
-    /// Packed, centred overlaps: rows `0..b1` prev, `b1..n` curr, `D` floats each.
+    /// Row stride of `sq_dist`: `2 * max_batch`, so the tail's rows stay put whatever `b2` is.
+    ld: usize,
+    /// The gathered overlaps as they are: rows `0..b1` prev, `b1..n` curr, `D` floats each.
+    raw: Vec<f32>,
+    /// Prev rows centred on prev's mean, then curr rows centred on curr's mean.
     z: Vec<f32>,
+    /// Curr rows centred on prev's mean (the rows of `Dxy`'s columns).
+    z_cross: Vec<f32>,
+    /// The pooled pack centred on the pooled mean, for the covariance operators (`D <= n`).
+    z_pooled: Vec<f32>,
+    /// Per-side sums and means, the pooled mean, and each side's mean minus the pooled one.
+    sum_prev: Vec<f64>,
+    sum_curr: Vec<f64>,
+    mean_prev: Vec<f64>,
+    mean_curr: Vec<f64>,
     mean: Vec<f64>,
-    /// `n x n` (row stride n): the squared distances, upper blocks only.
+    shift_prev: Vec<f64>,
+    shift_curr: Vec<f64>,
+    /// `n x ld`: the squared distances, upper blocks only.
     sq_dist: Vec<f32>,
     /// `D x D` pooled covariance when `D <= n` (the cheaper Lanczos operator).
     cov: Vec<f64>,
     /// The packs in column blocks for the covariance kernel (see `kernels::pack_column_blocks`).
     zc: Vec<f32>,
+    /// Squared norms of the rows of `z` (each centred on its side's mean).
     norms: Vec<f32>,
+    /// Squared norms of the rows of `z_cross`.
+    norms_cross: Vec<f32>,
+    /// Squared norms about the pooled mean (the Gram operator).
+    norms_pooled: Vec<f32>,
     row_min: Vec<f32>,
     col_min: Vec<f32>,
+    /// `1 + sum_j exp(-s d_ij)` over each point's own side (its own-KDE sum).
     own: Vec<f64>,
+    /// Scratch of `n` floats for the covariance operator.
+    zv: Vec<f64>,
     cross_row: Vec<f64>,
     cross_col: Vec<f64>,
-    /// The same packs transposed into panels of `TILE_COLS` samples (see `kernels::panel_index`).
-    zt: Vec<f32>,
+    /// Panel-major transposes (see `kernels::panel_index`) of the prev rows of `z`, of
+    /// `z_cross` and of the curr rows of `z`, each over its own sample indices.
+    zt_prev: Vec<f32>,
+    zt_cross: Vec<f32>,
+    zt_curr: Vec<f32>,
+    /// The bits of the tail's nonzero `Dxx` values, ascending (a prepared tail, median rule),
+    /// and the radix sort's scratch.
+    dxx_sorted: Vec<u32>,
+    sort_scratch: Vec<u32>,
     median: PairMedian,
     lanczos: LanczosBuffers,
-    /// Per row-block column sums of the kernel passes, `ceil(n / SUM_ROWS) x n`: each block sums
-    /// its own rows, and blocks are added in block order, so results do not depend on threads.
+    /// Per row-block column sums of the kernel passes: each block sums its own rows, and blocks
+    /// are added in block order, so results do not depend on threads.
     block_cols: Vec<f32>,
     /// Per row `(sum exp(-a d), sum exp(-s d))` of the kernel passes.
     row_sums: Vec<[f64; 2]>,
+    /// What the prev rows of the buffers hold, if anything.
+    tail: Option<Tail>,
+    /// Whether `tail` was set by [`StacWorkspace::prepare_next`].
+    prepared: bool,
+    /// Whether [`StacWorkspace::prepare_next`] sorts `Dxx` for the median rule.
+    presort_median: bool,
     /// Whether to split a query over the current rayon pool (see [`StacWorkspace::set_parallel`]).
     parallel: bool,
+}
+
+/// The previous batch as the buffers hold it.
+#[derive(Debug, Clone, Copy)]
+struct Tail {
+    /// Its samples.
+    b1: usize,
+    /// The `(a, s)` kernel scales `own[..b1]` and `within` were summed at, if they were.
+    scales: Option<(f32, f32)>,
+    /// `b1 + 2 sum_{i<j} exp(-a d_ij)` over the tail.
+    within: f64,
+    /// How many of the tail's pairs are in `dxx_sorted` (nonzero), if they were sorted.
+    sorted: Option<usize>,
 }
 
 /// Rows per task of the squared-distance pass.
@@ -136,6 +198,50 @@ impl Rows<'_> {
     }
 }
 
+/// The kernel scales `(gamma, bandwidth)` when neither depends on the data.
+fn fixed_scales(settings: &StacSettings, d: usize) -> Option<(f64, f64)> {
+    let gamma = match settings.mmd_gamma {
+        GammaRule::InverseDim => 1.0 / d as f64,
+        GammaRule::Fixed(v) => v,
+        GammaRule::Median | GammaRule::MaxEig => return None,
+    };
+    match settings.kde_bandwidth {
+        BandwidthRule::Fixed(bw) => Some((gamma, bw)),
+        BandwidthRule::MaxEig => None,
+    }
+}
+
+/// The `(a, s)` of the kernels `exp(-a d)` (MMD) and `exp(-s d)` (KDE), if the scales are usable.
+fn kernel_scales(gamma: f64, bandwidth: f64) -> Option<(f32, f32)> {
+    (gamma.is_finite() && bandwidth > 0.0).then_some((gamma as f32, (0.5 / (bandwidth * bandwidth)) as f32))
+}
+
+/// Copies `m` rows of `d` floats into panel-major order (see `kernels::panel_index`), the last
+/// panel's padding samples zero.
+fn transpose_panels(rows: &[f32], m: usize, d: usize, out: &mut [f32]) {
+    let panel = kernels::TILE_COLS;
+    for p in 0..m.div_ceil(panel) {
+        let out = &mut out[p * d * panel..(p + 1) * d * panel];
+        let samples = panel.min(m - p * panel);
+        for c in 0..d {
+            let o = &mut out[c * panel..(c + 1) * panel];
+            for (l, v) in o[..samples].iter_mut().enumerate() {
+                *v = rows[(p * panel + l) * d + c];
+            }
+            o[samples..].fill(0.0);
+        }
+    }
+}
+
+/// `dst = src - mean` row by row (in float64, rounded once), and each row's squared norm.
+fn centre_rows(src: &[f32], mean: &[f64], d: usize, dst: &mut [f32], norms: &mut [f32]) {
+    for ((s, t), norm) in src.chunks_exact(d).zip(dst.chunks_exact_mut(d)).zip(norms) {
+        t.copy_from_slice(s);
+        kernels::centre(t, mean);
+        *norm = kernels::dot_f32(t, t) as f32;
+    }
+}
+
 impl StacWorkspace {
     /// Buffers for batches of up to `max_batch` samples of `geometry`'s chunks.
     pub fn new(geometry: OverlapGeometry, max_batch: usize) -> Self {
@@ -143,23 +249,45 @@ impl StacWorkspace {
         let n = 2 * max_batch;
         // The Gram operator (dimension n, taken while 2 D > n) or a covariance one (D <= n / 2).
         let lanczos_dim = n.min(2 * d);
+        let panels = max_batch.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS * d;
+        let side_blocks = max_batch.div_ceil(SUM_ROWS) * max_batch;
         Self {
+            ld: n,
+            raw: vec![0.0; n * d],
             z: vec![0.0; n * d],
+            z_cross: vec![0.0; max_batch * d],
+            z_pooled: vec![0.0; if d <= n { n * d } else { 0 }],
+            sum_prev: vec![0.0; d],
+            sum_curr: vec![0.0; d],
+            mean_prev: vec![0.0; d],
+            mean_curr: vec![0.0; d],
             mean: vec![0.0; d],
+            shift_prev: vec![0.0; d],
+            shift_curr: vec![0.0; d],
             sq_dist: vec![0.0; n * n],
             cov: vec![0.0; if d <= n { d * d } else { 0 }],
             zc: vec![0.0; if d <= n { d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n } else { 0 }],
             norms: vec![0.0; n],
+            norms_cross: vec![0.0; max_batch],
+            norms_pooled: vec![0.0; n],
             row_min: vec![0.0; max_batch],
             col_min: vec![0.0; max_batch],
             own: vec![0.0; n],
+            zv: vec![0.0; n],
             cross_row: vec![0.0; max_batch],
             cross_col: vec![0.0; max_batch],
-            zt: vec![0.0; n.div_ceil(kernels::TILE_COLS) * kernels::TILE_COLS * d],
+            zt_prev: vec![0.0; panels],
+            zt_cross: vec![0.0; panels],
+            zt_curr: vec![0.0; panels],
+            dxx_sorted: vec![0; max_batch * max_batch.saturating_sub(1) / 2],
+            sort_scratch: vec![0; max_batch * max_batch.saturating_sub(1) / 2],
             median: PairMedian::new(n),
             lanczos: LanczosBuffers::new(lanczos_dim),
-            block_cols: vec![0.0; n.div_ceil(SUM_ROWS) * n],
+            block_cols: vec![0.0; side_blocks],
             row_sums: vec![[0.0; 2]; n],
+            tail: None,
+            prepared: false,
+            presort_median: true,
             parallel: true,
             geometry,
             max_batch,
@@ -191,16 +319,22 @@ impl StacWorkspace {
     }
 
     /// The three distances between all samples of `prev` (its tail) and `curr` (its head).
+    /// Replaces any prepared tail (see [`StacWorkspace::prepare_next`]).
     pub fn distances(
         &mut self,
         prev: ChunkBatch<'_>,
         curr: ChunkBatch<'_>,
         settings: &StacSettings,
     ) -> Result<StacDistances, StacError> {
-        self.compute(prev, Rows::All(prev.batch()), curr, Rows::All(curr.batch()), settings)
+        self.prepared = false;
+        self.check(Side::Prev, prev, Rows::All(prev.batch()))?;
+        self.check(Side::Curr, curr, Rows::All(curr.batch()))?;
+        self.load_tail(prev, Rows::All(prev.batch()), settings, false)?;
+        self.score(curr, Rows::All(curr.batch()), settings)
     }
 
     /// The three distances between the chosen samples of each batch (sub-sampling).
+    /// Replaces any prepared tail (see [`StacWorkspace::prepare_next`]).
     pub fn distances_of_rows(
         &mut self,
         prev: ChunkBatch<'_>,
@@ -209,39 +343,223 @@ impl StacWorkspace {
         curr_rows: &[usize],
         settings: &StacSettings,
     ) -> Result<StacDistances, StacError> {
+        self.prepared = false;
         for (side, batch, rows) in [(Side::Prev, prev, prev_rows), (Side::Curr, curr, curr_rows)] {
             if let Some(&index) = rows.iter().find(|&&r| r >= batch.batch()) {
                 return Err(StacError::RowOutOfRange { side, index, batch: batch.batch() });
             }
         }
-        self.compute(prev, Rows::Some(prev_rows), curr, Rows::Some(curr_rows), settings)
+        self.check(Side::Prev, prev, Rows::Some(prev_rows))?;
+        self.check(Side::Curr, curr, Rows::Some(curr_rows))?;
+        self.load_tail(prev, Rows::Some(prev_rows), settings, false)?;
+        self.score(curr, Rows::Some(curr_rows), settings)
     }
 
-    fn compute(
+    /// Does now, with `batch` (all its samples) as the previous batch of the next query, the
+    /// work that needs no other batch: packs its tail, forms `Dxx`, sorts its nonzero values
+    /// when `settings` take the median rule, and sums its self-kernels when neither kernel
+    /// scale depends on the data. Call it when the verdict of `batch`'s own query is out, then
+    /// [`StacWorkspace::distances_from_prepared`] with the next batch: the distances are
+    /// bit-identical to `distances(batch, next, settings)`. Allocates nothing.
+    pub fn prepare_next(&mut self, batch: ChunkBatch<'_>, settings: &StacSettings) -> Result<(), StacError> {
+        self.prepared = false;
+        self.check(Side::Prev, batch, Rows::All(batch.batch()))?;
+        let sort = self.presort_median && matches!(settings.mmd_gamma, GammaRule::Median);
+        self.load_tail(batch, Rows::All(batch.batch()), settings, sort)?;
+        self.prepared = true;
+        Ok(())
+    }
+
+    /// Whether [`StacWorkspace::prepare_next`] radix-sorts the tail's `Dxx` values for the
+    /// median rule (default: yes). Sorting moves the tail's share of the median's counting off
+    /// the critical path but costs more than it saves there (a few hundred microseconds of idle
+    /// time per query at B = 256): turn it off where total CPU matters more than the critical
+    /// path (many policies on one daemon). The distances are the same bits either way (the
+    /// median is an exact order statistic).
+    pub fn set_presort_median(&mut self, presort: bool) {
+        self.presort_median = presort;
+    }
+
+    /// Whether a batch is prepared (see [`StacWorkspace::prepare_next`]).
+    pub fn is_prepared(&self) -> bool {
+        self.prepared
+    }
+
+    /// The three distances between the batch last given to [`StacWorkspace::prepare_next`] and
+    /// `curr`, computing only the terms that need `curr` (`Dxy`, `Dyy`, the kernel scales when
+    /// they depend on the data, the sums). Settings other than the ones it was prepared with
+    /// are fine (what depends on them is recomputed).
+    ///
+    /// The preparation is used up (also on error): the next query's previous batch is `curr`,
+    /// which wants its own [`StacWorkspace::prepare_next`]; until then [`StacWorkspace::is_prepared`]
+    /// is false and this returns `NotPrepared`, so a stale tail is never scored against (a
+    /// caller that did not prepare falls back to [`StacWorkspace::distances`]).
+    pub fn distances_from_prepared(
         &mut self,
-        prev: ChunkBatch<'_>,
-        prev_rows: Rows<'_>,
         curr: ChunkBatch<'_>,
-        curr_rows: Rows<'_>,
         settings: &StacSettings,
     ) -> Result<StacDistances, StacError> {
+        if !std::mem::replace(&mut self.prepared, false) {
+            return Err(StacError::NotPrepared);
+        }
+        self.check(Side::Curr, curr, Rows::All(curr.batch()))?;
+        self.score(curr, Rows::All(curr.batch()), settings)
+    }
+
+    /// The shape checks of one side.
+    fn check(&self, side: Side, batch: ChunkBatch<'_>, rows: Rows<'_>) -> Result<(), StacError> {
         let expected = self.geometry.chunk_len();
-        for (side, batch, rows) in [(Side::Prev, prev, prev_rows), (Side::Curr, curr, curr_rows)] {
-            let got = batch.data().len() / batch.batch();
-            if got != expected {
-                return Err(StacError::ChunkLen { side, got, expected });
+        let got = batch.data().len() / batch.batch();
+        if got != expected {
+            return Err(StacError::ChunkLen { side, got, expected });
+        }
+        if rows.len() == 0 {
+            return Err(StacError::Empty { side });
+        }
+        if rows.len() > self.max_batch {
+            return Err(StacError::TooManySamples { side, got: rows.len(), max: self.max_batch });
+        }
+        Ok(())
+    }
+
+    /// Gathers one side's overlaps into `raw` from row `row0` on, checking every value.
+    fn gather(&mut self, side: Side, batch: ChunkBatch<'_>, rows: Rows<'_>, row0: usize) -> Result<(), StacError> {
+        let g = &self.geometry;
+        let (steps, a, kept) = (g.overlap_steps(), g.action_dim(), g.kept());
+        let (kdim, d) = (kept.len(), g.dim());
+        let first = if side == Side::Prev { g.exec() } else { 0 };
+        let mut ok = true;
+        for r in 0..rows.len() {
+            let chunk = batch.chunk(rows.get(r));
+            let dst = &mut self.raw[(row0 + r) * d..(row0 + r + 1) * d];
+            if kdim == a {
+                dst.copy_from_slice(&chunk[first * a..(first + steps) * a]);
+            } else {
+                for t in 0..steps {
+                    let src = &chunk[(first + t) * a..(first + t + 1) * a];
+                    for (o, &c) in dst[t * kdim..(t + 1) * kdim].iter_mut().zip(kept) {
+                        *o = src[c];
+                    }
+                }
             }
-            if rows.len() == 0 {
-                return Err(StacError::Empty { side });
-            }
-            if rows.len() > self.max_batch {
-                return Err(StacError::TooManySamples { side, got: rows.len(), max: self.max_batch });
+            ok &= kernels::all_within(dst, MAX_MAGNITUDE);
+        }
+        if ok {
+            return Ok(());
+        }
+        for r in 0..rows.len() {
+            let sample = rows.get(r);
+            let chunk = batch.chunk(sample);
+            for t in 0..steps {
+                for &c in kept {
+                    let value = chunk[(first + t) * a + c];
+                    if value.is_nan() || value.abs() > MAX_MAGNITUDE {
+                        return Err(StacError::NonFinite { side, sample, step: first + t, dim: c, value });
+                    }
+                }
             }
         }
-        let (b1, b2) = (prev_rows.len(), curr_rows.len());
+        unreachable!("a bad value was seen while gathering")
+    }
+
+    /// Everything that depends on the previous batch alone: its pack centred on its mean, its
+    /// panels, `Dxx`, optionally its sorted nonzero `Dxx` values, and its self-kernel sums
+    /// when `settings` fix both scales.
+    fn load_tail(
+        &mut self,
+        prev: ChunkBatch<'_>,
+        rows: Rows<'_>,
+        settings: &StacSettings,
+        sort: bool,
+    ) -> Result<(), StacError> {
+        self.tail = None;
+        let b1 = rows.len();
+        let (d, ld) = (self.geometry.dim(), self.ld);
+        self.gather(Side::Prev, prev, rows, 0)?;
+        let sum = &mut self.sum_prev[..d];
+        sum.fill(0.0);
+        for zi in self.raw[..b1 * d].chunks_exact(d) {
+            kernels::accumulate_f64(zi, sum);
+        }
+        for (m, &s) in self.mean_prev.iter_mut().zip(sum.iter()) {
+            *m = s / b1 as f64;
+        }
+        centre_rows(&self.raw[..b1 * d], &self.mean_prev, d, &mut self.z[..b1 * d], &mut self.norms[..b1]);
+        transpose_panels(&self.z[..b1 * d], b1, d, &mut self.zt_prev);
+
+        // Dxx's upper triangle, DIST_ROWS rows per task. Tiles start on panels, so a row's
+        // first tile may reach left of the diagonal into the lower triangle, which nothing reads.
+        let parallel = self.split(2 * b1);
+        let (z, zt, norms) = (&self.z[..b1 * d], &self.zt_prev[..], &self.norms[..b1]);
+        let panel_start = |j: usize| j / kernels::TILE_COLS * kernels::TILE_COLS;
+        for_chunks(parallel, &mut self.sq_dist[..b1 * ld], DIST_ROWS * ld, |task, g| {
+            let first = task * DIST_ROWS;
+            let count = g.len() / ld;
+            let j0 = panel_start(first + 1);
+            if first + 1 < b1 {
+                kernels::sq_dist_block(z, d, first, count, norms, zt, j0, b1, norms, &mut g[j0..], ld);
+            }
+            for r in 0..count {
+                g[r * ld + first + r] = 0.0;
+            }
+        });
+
+        let sorted = sort.then(|| {
+            let g = &self.sq_dist;
+            let mut count = 0;
+            for i in 0..b1 {
+                for &v in &g[i * ld + i + 1..i * ld + b1] {
+                    self.dxx_sorted[count] = v.to_bits();
+                    count += usize::from(v != 0.0);
+                }
+            }
+            radix_sort_bits(&mut self.dxx_sorted[..count], &mut self.sort_scratch);
+            count
+        });
+        self.tail = Some(Tail { b1, scales: None, within: 0.0, sorted });
+        if let Some((a, s)) = fixed_scales(settings, d).and_then(|(g, bw)| kernel_scales(g, bw)) {
+            self.tail_sums(a, s);
+        }
+        Ok(())
+    }
+
+    /// The tail's self-kernel sums at scales `(a, s)`, remembered in `tail`.
+    fn tail_sums(&mut self, a: f32, s: f32) {
+        let b1 = self.tail.expect("a tail is loaded").b1;
+        let within = self.side_sums(0, b1, a, s);
+        let tail = self.tail.as_mut().expect("a tail is loaded");
+        tail.scales = Some((a, s));
+        tail.within = within;
+    }
+
+    /// Scores `curr` against the loaded tail.
+    fn score(
+        &mut self,
+        curr: ChunkBatch<'_>,
+        rows: Rows<'_>,
+        settings: &StacSettings,
+    ) -> Result<StacDistances, StacError> {
+        let b1 = self.tail.expect("a tail is loaded").b1;
+        let b2 = rows.len();
+        let n = b1 + b2;
         let d = self.geometry.dim();
 
-        self.pack(prev, prev_rows, curr, curr_rows)?;
+        self.gather(Side::Curr, curr, rows, b1)?;
+        let sum = &mut self.sum_curr[..d];
+        sum.fill(0.0);
+        for zi in self.raw[b1 * d..n * d].chunks_exact(d) {
+            kernels::accumulate_f64(zi, sum);
+        }
+        let sums = self.sum_prev.iter().zip(&self.sum_curr);
+        for ((mc, m), (&sp, &sc)) in self.mean_curr.iter_mut().zip(self.mean.iter_mut()).zip(sums) {
+            *mc = sc / b2 as f64;
+            *m = (sp + sc) / n as f64;
+        }
+        let raw_curr = &self.raw[b1 * d..n * d];
+        centre_rows(raw_curr, &self.mean_curr, d, &mut self.z[b1 * d..n * d], &mut self.norms[b1..n]);
+        centre_rows(raw_curr, &self.mean_prev, d, &mut self.z_cross[..b2 * d], &mut self.norms_cross[..b2]);
+        transpose_panels(&self.z[b1 * d..n * d], b2, d, &mut self.zt_curr);
+        transpose_panels(&self.z_cross[..b2 * d], b2, d, &mut self.zt_cross);
         self.squared_distances(b1, b2);
         let lambda = if settings.needs_max_eig() { self.pooled_lambda_max(b1, b2) } else { f64::NAN };
 
@@ -258,238 +576,195 @@ impl StacWorkspace {
             BandwidthRule::Fixed(v) => v,
             BandwidthRule::MaxEig => lambda.sqrt(),
         };
-        if !(gamma.is_finite() && bandwidth > 0.0) {
+        let Some((a, s)) = kernel_scales(gamma, bandwidth) else {
             // Only when every pooled sample is the same point: then all distances are 0.
             return Ok(StacDistances { mmd: 0.0, kl_forward: 0.0, kl_reverse: 0.0, gamma, bandwidth });
-        }
-        let (mmd, kl_forward, kl_reverse) =
-            self.kernel_sums(b1, b2, gamma as f32, (0.5 / (bandwidth * bandwidth)) as f32);
+        };
+        let (mmd, kl_forward, kl_reverse) = self.kernel_sums(b1, b2, a, s);
         Ok(StacDistances { mmd, kl_forward, kl_reverse, gamma, bandwidth })
-    }
-
-    /// Packs both overlaps into `z` (`n x D`) and its panel-major transpose `zt`, centred
-    /// by their pooled mean, and checks every value.
-    fn pack(
-        &mut self,
-        prev: ChunkBatch<'_>,
-        prev_rows: Rows<'_>,
-        curr: ChunkBatch<'_>,
-        curr_rows: Rows<'_>,
-    ) -> Result<(), StacError> {
-        let g = &self.geometry;
-        let (steps, a, kept) = (g.overlap_steps(), g.action_dim(), g.kept());
-        let (kdim, d) = (kept.len(), g.dim());
-        let sides = [(Side::Prev, prev, prev_rows, g.exec()), (Side::Curr, curr, curr_rows, 0)];
-        // Gather each overlap into its row of z (one copy when every dim is kept), then the
-        // pooled mean and the centring in vectorised passes over the rows.
-        let mut row = 0;
-        let mut ok = true;
-        for &(_, batch, rows, first) in &sides {
-            for r in 0..rows.len() {
-                let chunk = batch.chunk(rows.get(r));
-                let dst = &mut self.z[row * d..(row + 1) * d];
-                if kdim == a {
-                    dst.copy_from_slice(&chunk[first * a..(first + steps) * a]);
-                } else {
-                    for t in 0..steps {
-                        let src = &chunk[(first + t) * a..(first + t + 1) * a];
-                        for (o, &c) in dst[t * kdim..(t + 1) * kdim].iter_mut().zip(kept) {
-                            *o = src[c];
-                        }
-                    }
-                }
-                ok &= kernels::all_within(dst, MAX_MAGNITUDE);
-                row += 1;
-            }
-        }
-        let n = row;
-        let mean = &mut self.mean[..d];
-        mean.fill(0.0);
-        for zi in self.z[..n * d].chunks_exact(d) {
-            kernels::accumulate_f64(zi, mean);
-        }
-        mean.iter_mut().for_each(|m| *m /= n as f64);
-        for zi in self.z[..n * d].chunks_exact_mut(d) {
-            kernels::centre(zi, mean);
-        }
-        // The panel-major transpose, panel by panel: contiguous writes, reads down the rows.
-        let panel = kernels::TILE_COLS;
-        for p in 0..n.div_ceil(panel) {
-            let out = &mut self.zt[p * d * panel..(p + 1) * d * panel];
-            let samples = panel.min(n - p * panel);
-            for c in 0..d {
-                let o = &mut out[c * panel..(c + 1) * panel];
-                for (l, v) in o[..samples].iter_mut().enumerate() {
-                    *v = self.z[(p * panel + l) * d + c];
-                }
-                // The last panel's padding samples read as zeros.
-                o[samples..].fill(0.0);
-            }
-        }
-        if ok {
-            return Ok(());
-        }
-        for &(side, batch, rows, first) in &sides {
-            for r in 0..rows.len() {
-                let sample = rows.get(r);
-                let chunk = batch.chunk(sample);
-                for t in 0..steps {
-                    for &c in kept {
-                        let value = chunk[(first + t) * a + c];
-                        if value.is_nan() || value.abs() > MAX_MAGNITUDE {
-                            return Err(StacError::NonFinite { side, sample, step: first + t, dim: c, value });
-                        }
-                    }
-                }
-            }
-        }
-        unreachable!("a bad value was seen while packing")
     }
 
     /// `lambda_max` of the pooled covariance (ddof = 1), through the cheapest of three
     /// operators with the same nonzero spectrum: the `D x D` covariance formed by a packed
-    /// kernel (small `D`), the covariance applied as `Z^T (Z v)` straight from the pack
+    /// kernel (small `D`), the covariance applied as `Z^T (Z v)` straight from the pooled pack
     /// (`D <= n / 2`), and the `n x n` Gram read off the squared distances (larger `D`): on
-    /// centred data `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`. Costs per query, with `S` Lanczos
-    /// steps: `n D^2 / 2 + S D^2`, `2 S n D` and `S n^2` multiply-adds.
+    /// data centred on the pooled mean `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`. Costs per
+    /// query, with `S` Lanczos steps: `n D^2 / 2 + S D^2`, `2 S n D` and `S n^2` multiply-adds.
     fn pooled_lambda_max(&mut self, b1: usize, b2: usize) -> f64 {
         let n = b1 + b2;
-        let d = self.geometry.dim();
+        let (d, ld) = (self.geometry.dim(), self.ld);
         let scale = 1.0 / (n as f64 - 1.0).max(1.0);
         if 2 * d > n {
-            let op = GramFromDistances { d: &self.sq_dist[..n * n], norms: &self.norms[..n], n, scale };
-            return lambda_max(&op, &mut self.lanczos);
-        }
-        if d * (n / 2 + TYPICAL_LANCZOS_STEPS) >= 2 * TYPICAL_LANCZOS_STEPS * n {
-            let op =
-                CovarianceOfPack { z: &self.z[..n * d], n, d, scale, zv: std::cell::RefCell::new(&mut self.own[..n]) };
-            return lambda_max(&op, &mut self.lanczos);
-        }
-        {
-            let parallel = self.split(n);
-            let cov = &mut self.cov[..d * d];
-            let zc = &mut self.zc[..d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n];
-            kernels::pack_column_blocks(&self.z[..n * d], n, d, zc);
-            let zc = &*zc;
-            for_chunks(parallel, cov, kernels::COV_ROWS * d, |task, rows| {
-                kernels::covariance_rows(zc, n, d, task * kernels::COV_ROWS, rows);
-            });
-            for c1 in 0..d {
-                for c2 in c1..d {
-                    let v = cov[c1 * d + c2] * scale;
-                    cov[c1 * d + c2] = v;
-                    cov[c2 * d + c1] = v;
+            // Each side's norms about the pooled mean, from its rows centred on its own mean.
+            for (side, shift) in [(&self.mean_prev, &mut self.shift_prev), (&self.mean_curr, &mut self.shift_curr)] {
+                for ((s, &m), &pooled) in shift.iter_mut().zip(side.iter()).zip(&self.mean) {
+                    *s = m - pooled;
                 }
             }
-            lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
+            for (i, (norm, zi)) in self.norms_pooled[..n].iter_mut().zip(self.z.chunks_exact(d)).enumerate() {
+                let shift = if i < b1 { &self.shift_prev[..d] } else { &self.shift_curr[..d] };
+                *norm = kernels::shifted_sq_norm(zi, shift) as f32;
+            }
+            let op = GramFromDistances { d: &self.sq_dist, norms: &self.norms_pooled[..n], n, ld, scale };
+            return lambda_max(&op, &mut self.lanczos);
         }
+        let zp = &mut self.z_pooled[..n * d];
+        zp.copy_from_slice(&self.raw[..n * d]);
+        for zi in zp.chunks_exact_mut(d) {
+            kernels::centre(zi, &self.mean);
+        }
+        if d * (n / 2 + TYPICAL_LANCZOS_STEPS) >= 2 * TYPICAL_LANCZOS_STEPS * n {
+            let op = CovarianceOfPack {
+                z: &self.z_pooled[..n * d],
+                n,
+                d,
+                scale,
+                zv: std::cell::RefCell::new(&mut self.zv[..n]),
+            };
+            return lambda_max(&op, &mut self.lanczos);
+        }
+        let parallel = self.split(n);
+        let cov = &mut self.cov[..d * d];
+        let zc = &mut self.zc[..d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n];
+        kernels::pack_column_blocks(&self.z_pooled[..n * d], n, d, zc);
+        let zc = &*zc;
+        for_chunks(parallel, cov, kernels::COV_ROWS * d, |task, rows| {
+            kernels::covariance_rows(zc, n, d, task * kernels::COV_ROWS, rows);
+        });
+        for c1 in 0..d {
+            for c2 in c1..d {
+                let v = cov[c1 * d + c2] * scale;
+                cov[c1 * d + c2] = v;
+                cov[c2 * d + c1] = v;
+            }
+        }
+        lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
     }
 
-    /// The squared-distance blocks `Dxx`, `Dyy` (upper triangles) and `Dxy` of `sq_dist`, from
-    /// register-tiled dot products of the packs and the norm expansion (accurate on centred
+    /// The blocks that need the current batch: `Dxy` (prev rows centred on prev's mean against
+    /// curr centred on the same mean) and `Dyy`'s upper triangle (curr centred on its own
+    /// mean), from register-tiled dot products and the norm expansion (accurate on centred
     /// data), with the row and column minima of `Dxy`. No library SGEMM: it allocates its
     /// packing buffers per call, and at these shapes its overheads dominate.
     fn squared_distances(&mut self, b1: usize, b2: usize) {
         let n = b1 + b2;
-        let d = self.geometry.dim();
+        let (d, ld) = (self.geometry.dim(), self.ld);
         let parallel = self.split(n);
-        let (z, zt) = (&self.z[..n * d], &self.zt[..]);
-        for i in 0..n {
-            self.norms[i] = kernels::dot_f32(&z[i * d..(i + 1) * d], &z[i * d..(i + 1) * d]) as f32;
-        }
-        let norms = &self.norms[..n];
+        let (z, zt_cross, zt_curr) = (&self.z[..n * d], &self.zt_cross[..], &self.zt_curr[..]);
+        let (norms, norms_cross) = (&self.norms[..n], &self.norms_cross[..b2]);
+        let (z_curr, norms_curr) = (&z[b1 * d..], &norms[b1..]);
         let panel_start = |j: usize| j / kernels::TILE_COLS * kernels::TILE_COLS;
         // Each task owns DIST_ROWS rows of the matrix; a row's values do not depend on the split.
-        for_chunks(parallel, &mut self.sq_dist[..n * n], DIST_ROWS * n, |task, g| {
+        for_chunks(parallel, &mut self.sq_dist[..n * ld], DIST_ROWS * ld, |task, g| {
             let first = task * DIST_ROWS;
-            let last = first + g.len() / n;
-            // Sub-ranges that stay on one side of b1.
+            let last = first + g.len() / ld;
             let cut = b1.clamp(first, last);
-            for (start, end) in [(first, cut), (cut, last)] {
-                if start == end {
-                    continue;
-                }
-                let local = |i: usize| (i - first) * n;
-                if start < b1 {
-                    // Dxy first: its first tile may start left of b1, in Dxx's columns, next.
-                    let j0 = panel_start(b1);
-                    kernels::sq_dist_block(z, d, start, end - start, zt, j0, n, norms, &mut g[local(start) + j0..], n);
-                }
-                let block_end = if start < b1 { b1 } else { n };
-                // Tiles start on panels, so the first tile may reach left of the diagonal
-                // into the lower triangle, which nothing reads.
-                let j0 = panel_start(start + 1);
-                if start + 1 < block_end {
+            if first < cut {
+                // Dxy: prev rows against every curr sample, into columns b1..n.
+                kernels::sq_dist_block(z, d, first, cut - first, norms, zt_cross, 0, b2, norms_cross, &mut g[b1..], ld);
+            }
+            if cut < last {
+                // Dyy past the diagonal, in curr's own indices; tiles start on panels, so a
+                // row's first tile may reach into the lower triangle, which nothing reads.
+                let (i0, rows) = (cut - b1, last - cut);
+                let j0 = panel_start(i0 + 1);
+                let local = (cut - first) * ld + b1 + j0;
+                if i0 + 1 < b2 {
                     kernels::sq_dist_block(
-                        z,
+                        z_curr,
                         d,
-                        start,
-                        end - start,
-                        zt,
+                        i0,
+                        rows,
+                        norms_curr,
+                        zt_curr,
                         j0,
-                        block_end,
-                        norms,
-                        &mut g[local(start) + j0..],
-                        n,
+                        b2,
+                        norms_curr,
+                        &mut g[local..],
+                        ld,
                     );
                 }
-                for i in start..end {
-                    g[local(i) + i] = 0.0;
+                for r in 0..rows {
+                    g[(cut - first + r) * ld + cut + r] = 0.0;
                 }
             }
         });
-        let g = &self.sq_dist[..n * n];
+        let g = &self.sq_dist[..n * ld];
         let col_min = &mut self.col_min[..b2];
         col_min.fill(f32::INFINITY);
         for i in 0..b1 {
-            let row = &g[i * n + b1..i * n + n];
+            let row = &g[i * ld + b1..i * ld + n];
             self.row_min[i] = kernels::row_min(row);
             kernels::min_into(col_min, row);
         }
     }
 
-    /// numpy's median of the pooled nonzero squared pairwise distances (each pair once).
+    /// numpy's median of the pooled nonzero squared pairwise distances (each pair once), the
+    /// tail's own pairs from their sorted values when it was prepared.
     fn median_pooled_distance(&mut self, b1: usize, b2: usize) -> Option<f64> {
-        let n = b1 + b2;
+        let (n, ld) = (b1 + b2, self.ld);
         let g = &self.sq_dist;
         // Row i past the diagonal: Dxx then Dxy for a prev row, Dyy for a curr row.
-        self.median.median(n, |i| &g[i * n + i + 1..i * n + n])
+        let row = |i: usize| &g[i * ld + i + 1..i * ld + n];
+        match self.tail.and_then(|t| t.sorted) {
+            Some(count) => {
+                let zeros = b1 * (b1 - 1) / 2 - count;
+                let scan = |i: usize| if i < b1 { &g[i * ld + b1..i * ld + n] } else { row(i) };
+                self.median.median(n, row, scan, &self.dxx_sorted[..count], zeros)
+            }
+            None => self.median.median(n, row, row, &[], 0),
+        }
     }
 
-    /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
-    fn kernel_sums(&mut self, b1: usize, b2: usize, a: f32, s: f32) -> (f64, f64, f64) {
-        let n = b1 + b2;
-        let parallel = self.split(n);
-        let g = &self.sq_dist[..n * n];
-        // Within both blocks: each row past its diagonal, its column terms into its block's sums.
-        let blocks = n.div_ceil(SUM_ROWS);
+    /// `b + 2 sum_{i<j} exp(-a d_ij)` over the points `r0..r1` of one side (returned), and each
+    /// point's `own = 1 + sum_{j != i} exp(-s d_ij)` over the side, in blocks of `SUM_ROWS` rows
+    /// from `r0`: each block sums its rows past the diagonal and their column terms, the blocks'
+    /// column sums are added in block order.
+    fn side_sums(&mut self, r0: usize, r1: usize, a: f32, s: f32) -> f64 {
+        let (m, ld) = (r1 - r0, self.ld);
+        let parallel = self.split(2 * m);
+        let g = &self.sq_dist;
+        let blocks = m.div_ceil(SUM_ROWS);
         for_chunks2(
             parallel,
-            &mut self.block_cols[..blocks * n],
-            n,
-            &mut self.row_sums[..n],
+            &mut self.block_cols[..blocks * m],
+            m,
+            &mut self.row_sums[r0..r1],
             SUM_ROWS,
             |blk, cols, sums| {
                 cols.fill(0.0);
                 for (r, out) in sums.iter_mut().enumerate() {
-                    let i = blk * SUM_ROWS + r;
-                    let end = if i < b1 { b1 } else { n };
-                    let row = &g[i * n + i + 1..i * n + end];
-                    let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, &mut cols[i + 1..end]);
+                    let li = blk * SUM_ROWS + r;
+                    let i = r0 + li;
+                    let row = &g[i * ld + i + 1..i * ld + r1];
+                    let (ra, rb) = kernels::dual_exp_row(row, a, s, 0.0, &mut cols[li + 1..m]);
                     *out = [ra, rb];
                 }
             },
         );
-        let own = &mut self.own[..n];
-        let mut within = [b1 as f64, b2 as f64];
-        for (i, (o, &[ra, rb])) in own.iter_mut().zip(&self.row_sums[..n]).enumerate() {
-            within[usize::from(i >= b1)] += 2.0 * ra;
+        let mut within = m as f64;
+        for (o, &[ra, rb]) in self.own[r0..r1].iter_mut().zip(&self.row_sums[r0..r1]) {
+            within += 2.0 * ra;
             *o = 1.0 + rb;
         }
-        sum_blocks_into(&self.block_cols[..blocks * n], n, own);
+        sum_blocks_into(&self.block_cols[..blocks * m], m, &mut self.own[r0..r1]);
+        within
+    }
+
+    /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
+    fn kernel_sums(&mut self, b1: usize, b2: usize, a: f32, s: f32) -> (f64, f64, f64) {
+        let (n, ld) = (b1 + b2, self.ld);
+        let tail = self.tail.expect("a tail is loaded");
+        if tail.scales != Some((a, s)) {
+            self.tail_sums(a, s);
+        }
+        let within_prev = self.tail.expect("a tail is loaded").within;
+        let within_curr = self.side_sums(b1, n, a, s);
 
         // Across: prev rows against curr columns, shifted by the row and column minima when
         // some kernel values would underflow.
+        let parallel = self.split(n);
+        let g = &self.sq_dist[..n * ld];
         let row_min = &self.row_min[..b1];
         let col_min = &self.col_min[..b2];
         let worst_row = row_min.iter().copied().fold(0.0f32, f32::max);
@@ -506,7 +781,7 @@ impl StacWorkspace {
                 cols.fill(0.0);
                 for (r, out) in sums.iter_mut().enumerate() {
                     let i = blk * SUM_ROWS + r;
-                    let row = &g[i * n + b1..i * n + n];
+                    let row = &g[i * ld + b1..i * ld + n];
                     if shifted {
                         let (ra, rb) = kernels::dual_exp_row_no_cols(row, a, s, row_min[i]);
                         kernels::shifted_exp_into_cols(row, s, col_min, cols);
@@ -530,7 +805,7 @@ impl StacWorkspace {
             *c = if shifted { c.ln() - (s * col_min[j]) as f64 } else { c.ln() };
         }
         let (nb1, nb2) = (b1 as f64, b2 as f64);
-        let mmd = within[0] / (nb1 * nb1) + within[1] / (nb2 * nb2) - 2.0 * cross / (nb1 * nb2);
+        let mmd = within_prev / (nb1 * nb1) + within_curr / (nb2 * nb2) - 2.0 * cross / (nb1 * nb2);
         let (ln1, ln2) = (nb1.ln(), nb2.ln());
         // log p(y) = ln own_y - ln b2, log q(y) = cross_col - ln b1 (the KDE constants cancel).
         let own = &self.own[..n];
@@ -595,12 +870,14 @@ impl SymmetricOperator for DenseOperator<'_> {
     }
 }
 
-/// The pooled Gram of the centred packs, `scale * G` with `G_ij = (n_i + n_j - d_ij) / 2`,
-/// from the upper triangle of the squared distances (row `i` holds `d_ij` for `j > i`).
+/// The pooled Gram of the packs centred on the pooled mean, `scale * G` with
+/// `G_ij = (n_i + n_j - d_ij) / 2`, from the upper triangle of the squared distances (row `i`,
+/// at `i * ld`, holds `d_ij` for `j > i`).
 struct GramFromDistances<'a> {
     d: &'a [f32],
     norms: &'a [f32],
     n: usize,
+    ld: usize,
     scale: f64,
 }
 
@@ -616,7 +893,7 @@ impl SymmetricOperator for GramFromDistances<'_> {
         // D v from the upper triangle: row i contributes a dot to out_i and an axpy to out_j.
         out.fill(0.0);
         for i in 0..n {
-            let row = &self.d[i * n + i + 1..i * n + n];
+            let row = &self.d[i * self.ld + i + 1..i * self.ld + n];
             let (dot, rest) = (kernels::dot_f32_f64(row, &v[i + 1..]), &mut out[i + 1..]);
             kernels::axpy_f32_f64(row, v[i], rest);
             out[i] += dot;
