@@ -878,18 +878,23 @@ mod tests {
         assert!(!dir.exists());
     }
 
-    #[test]
-    fn a_recording_streams_through_its_blocks_and_reads_back() {
-        let tmp = tempfile::tempdir().unwrap();
-        let config = RecordingConfig {
-            dir: tmp.path().to_path_buf(),
+    /// Every task recorded with frames, `buffer_bytes` of blocks, no retention limits.
+    fn streaming_config(dir: &Path, buffer_bytes: usize) -> RecordingConfig {
+        RecordingConfig {
+            dir: dir.to_path_buf(),
             tasks: vec!["*".into()],
             frames: true,
             queue: 64,
-            buffer_bytes: 64 * 1024,
+            buffer_bytes,
             max_total_bytes: 0,
             max_age_s: 0.0,
-        };
+        }
+    }
+
+    #[test]
+    fn a_recording_streams_through_its_blocks_and_reads_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let config = streaming_config(tmp.path(), 64 * 1024);
         let mut recorder = Recorder::start(&config, 4).unwrap();
         let meta = EpisodeMeta::new("t", 4, 2, 3, 10.0);
         let dir = tmp.path().join("t").join("ep");
@@ -948,15 +953,7 @@ mod tests {
     #[test]
     fn shared_frames_are_kept_by_reference_and_recorded_in_order() {
         let tmp = tempfile::tempdir().unwrap();
-        let config = RecordingConfig {
-            dir: tmp.path().to_path_buf(),
-            tasks: vec!["*".into()],
-            frames: true,
-            queue: 64,
-            buffer_bytes: 16 * 1024,
-            max_total_bytes: 0,
-            max_age_s: 0.0,
-        };
+        let config = streaming_config(tmp.path(), 16 * 1024);
         let mut recorder = Recorder::start(&config, 4).unwrap();
         let dir = tmp.path().join("t").join("shared");
         let mut rec = recorder.open(1, dir.clone(), EpisodeMeta::new("t", 4, 2, 3, 10.0), 8).unwrap();

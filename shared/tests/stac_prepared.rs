@@ -4,25 +4,12 @@
 //! sums, over an episode's consecutive queries, on the calling thread and on pools of 1 and 2, with
 //! and without the median's presorted tail.
 
+mod common;
+
+use common::{bits, data};
 use sentinel_core::stac::{
-    BandwidthRule, ChunkBatch, GammaRule, OverlapGeometry, StacDistances, StacError, StacSettings, StacWorkspace,
+    BandwidthRule, ChunkBatch, GammaRule, OverlapGeometry, StacError, StacSettings, StacWorkspace,
 };
-
-fn data(n: usize, seed: u64, shift: f32, spread: f32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|i| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            let u = (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
-            let mode = if (i / 7).is_multiple_of(2) { 1.0 } else { -1.0 };
-            mode + shift + spread * u
-        })
-        .collect()
-}
-
-fn bits(d: &StacDistances) -> [u64; 5] {
-    [d.mmd, d.kl_forward, d.kl_reverse, d.gamma, d.bandwidth].map(f64::to_bits)
-}
 
 fn every_rule() -> Vec<StacSettings> {
     let gammas = [GammaRule::Median, GammaRule::InverseDim, GammaRule::MaxEig, GammaRule::Fixed(0.3)];
