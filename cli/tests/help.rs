@@ -18,6 +18,8 @@ fn subcommand_help_lists_the_real_options() {
         ("vlm", &["--at", "--config", "--references"]),
         #[cfg(feature = "demo")]
         ("demo", &["--quick", "--batch", "--delta", "--vlm", "--weights"]),
+        #[cfg(feature = "demo")]
+        ("budget", &["--from", "--batches", "--delta", "--timed-queries"]),
     ];
     for (subcommand, options) in cases {
         let text = help(subcommand);
