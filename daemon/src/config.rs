@@ -2,44 +2,12 @@
 
 use std::path::{Path, PathBuf};
 
+use sentinel_core::config_file::ConfigFileError;
 use sentinel_core::wire::{MAX_SCALARS, ServiceNames};
 use serde::Deserialize;
 
 /// The default configuration, also shipped as `config/sentineld.toml`.
 pub const DEFAULT_CONFIG: &str = include_str!("../../config/sentineld.toml");
-
-/// Why a configuration was refused. Messages name the offending key.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    // The cause is part of the message, not a `source`: a report that prints the chain would
-    // print it twice.
-    #[error("cannot read {path}: {cause}")]
-    Read {
-        /// The file.
-        path: PathBuf,
-        /// The cause.
-        cause: std::io::Error,
-    },
-    /// Not TOML, unknown key, or a value of the wrong type (toml names the key).
-    #[error("{origin}: {}", cause.to_string().trim_end())]
-    Parse {
-        /// The file, or "built-in default".
-        origin: String,
-        /// The cause (in the message, not a `source`, as for `Read`).
-        cause: Box<toml::de::Error>,
-    },
-    /// A value outside its range.
-    #[error("{origin}: `{key}` {reason}")]
-    Invalid {
-        /// The file, or "built-in default".
-        origin: String,
-        /// The dotted key.
-        key: &'static str,
-        /// What is wrong.
-        reason: String,
-    },
-}
 
 /// How the daemon waits for requests.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -264,8 +232,8 @@ impl DaemonConfig {
 
     /// Reads and validates a file; keys it leaves out keep their default. Relative paths the
     /// file sets ([`RELATIVE_PATH_KEYS`]) are taken relative to the file's folder.
-    pub fn load(path: &Path) -> Result<DaemonConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|cause| ConfigError::Read { path: path.into(), cause })?;
+    pub fn load(path: &Path) -> Result<DaemonConfig, ConfigFileError> {
+        let text = std::fs::read_to_string(path).map_err(|cause| ConfigFileError::read(path, cause))?;
         let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
         let folder = absolute.parent().unwrap_or(Path::new("/"));
         Self::parse_in(&text, &path.display().to_string(), Some(folder))
@@ -273,15 +241,15 @@ impl DaemonConfig {
 
     /// Parses TOML text layered over the default, then validates it. Relative paths stay
     /// relative to the working directory (as in the built-in default).
-    pub fn parse(text: &str, origin: &str) -> Result<DaemonConfig, ConfigError> {
+    pub fn parse(text: &str, origin: &str) -> Result<DaemonConfig, ConfigFileError> {
         Self::parse_in(text, origin, None)
     }
 
     /// [`DaemonConfig::parse`], with the relative paths `text` sets for
     /// [`RELATIVE_PATH_KEYS`] joined onto `folder` when there is one. Keys `text` leaves out
     /// keep the built-in default's value, relative to the working directory.
-    pub fn parse_in(text: &str, origin: &str, folder: Option<&Path>) -> Result<DaemonConfig, ConfigError> {
-        let parse_err = |cause| ConfigError::Parse { origin: origin.to_owned(), cause: Box::new(cause) };
+    pub fn parse_in(text: &str, origin: &str, folder: Option<&Path>) -> Result<DaemonConfig, ConfigFileError> {
+        let parse_err = |cause: toml::de::Error| ConfigFileError::toml(origin, cause);
         let mut merged: toml::Table = DEFAULT_CONFIG.parse().map_err(parse_err)?;
         let mut user: toml::Table = text.parse().map_err(parse_err)?;
         if let Some(folder) = folder {
@@ -311,9 +279,8 @@ impl DaemonConfig {
         Ok(config)
     }
 
-    fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let invalid =
-            |key: &'static str, reason: String| Err(ConfigError::Invalid { origin: origin.to_owned(), key, reason });
+    fn validate(&self, origin: &str) -> Result<(), ConfigFileError> {
+        let invalid = |key: &'static str, reason: String| Err(ConfigFileError::invalid(origin, key, reason));
         let s = &self.service;
         if let Err(e) = ServiceNames::new(&s.prefix) {
             return invalid("service.prefix", e.to_string());

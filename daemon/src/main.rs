@@ -55,7 +55,7 @@ fn main() -> ExitCode {
 }
 
 /// The configuration `--config` (or the built-in default) and `--prefix` give.
-fn load_config(args: &Args) -> Result<DaemonConfig, sentineld::config::ConfigError> {
+fn load_config(args: &Args) -> Result<DaemonConfig, sentinel_core::config_file::ConfigFileError> {
     let mut config = match &args.config {
         Some(path) => DaemonConfig::load(path)?,
         None => DaemonConfig::builtin(),

@@ -24,11 +24,12 @@ pub mod band;
 use std::collections::BTreeMap;
 use std::fmt;
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::config_file::ConfigFileError;
 use crate::score::Detector;
 use crate::task::TaskStac;
 
@@ -94,11 +95,12 @@ impl FromStr for QuantileRule {
         match s {
             "conformal" => Ok(QuantileRule::Conformal),
             "reference" => Ok(QuantileRule::Reference),
-            other => Err(CalibrationError::Invalid {
-                source_name: "quantile rule".into(),
-                key: "quantile".into(),
-                problem: format!("{other:?} is neither \"conformal\" nor \"reference\""),
-            }),
+            other => Err(ConfigFileError::invalid(
+                "quantile rule",
+                "quantile",
+                format!("{other:?} is neither \"conformal\" nor \"reference\""),
+            )
+            .into()),
         }
     }
 }
@@ -129,11 +131,12 @@ impl FromStr for ThresholdKind {
         match s {
             "constant" => Ok(ThresholdKind::Constant),
             "band" => Ok(ThresholdKind::Band),
-            other => Err(CalibrationError::Invalid {
-                source_name: "threshold kind".into(),
-                key: "threshold".into(),
-                problem: format!("{other:?} is neither \"constant\" nor \"band\""),
-            }),
+            other => Err(ConfigFileError::invalid(
+                "threshold kind",
+                "threshold",
+                format!("{other:?} is neither \"constant\" nor \"band\""),
+            )
+            .into()),
         }
     }
 }
@@ -174,21 +177,15 @@ pub fn min_episodes(delta: f64) -> usize {
 
 fn check_inputs(scores: &[f64], delta: f64) -> Result<(), CalibrationError> {
     if !(delta > 0.0 && delta < 1.0) {
-        return Err(CalibrationError::Invalid {
-            source_name: "calibration".into(),
-            key: "delta".into(),
-            problem: format!("{delta} is not in (0, 1)"),
-        });
+        return Err(ConfigFileError::invalid("calibration", "delta", format!("{delta} is not in (0, 1)")).into());
     }
     if scores.is_empty() {
         return Err(CalibrationError::NoEpisodes);
     }
     if let Some(s) = scores.iter().find(|s| s.is_nan()) {
-        return Err(CalibrationError::Invalid {
-            source_name: "calibration".into(),
-            key: "scores".into(),
-            problem: format!("terminal score {s} is not a number"),
-        });
+        return Err(
+            ConfigFileError::invalid("calibration", "scores", format!("terminal score {s} is not a number")).into()
+        );
     }
     Ok(())
 }
@@ -272,33 +269,9 @@ struct EndTable {
 /// Why a calibration could not be computed, read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
-    /// The file cannot be read or written.
-    #[error("{}: {source}", path.display())]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The cause.
-        #[source]
-        source: std::io::Error,
-    },
-    /// Not valid TOML, an unknown key, or a value of the wrong type.
-    #[error("{source_name}: {message}")]
-    Toml {
-        /// The file (or what the text is).
-        source_name: String,
-        /// The parser's message.
-        message: String,
-    },
-    /// A key with an invalid value.
-    #[error("{source_name}: key `{key}`: {problem}")]
-    Invalid {
-        /// The file (or what the text is).
-        source_name: String,
-        /// The key.
-        key: String,
-        /// What is wrong with it.
-        problem: String,
-    },
+    /// The file cannot be read or written, is not valid TOML, or a key has an invalid value.
+    #[error(transparent)]
+    File(#[from] ConfigFileError),
     /// The file is cut short, still being written, corrupted or edited: its `[end]` table is
     /// missing or its checksum does not match.
     #[error(
@@ -398,8 +371,7 @@ impl CalibrationFile {
 
     /// Reads and checks a calibration file (see [`CalibrationFile::from_toml`]).
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
-        let text =
-            fs::read_to_string(path).map_err(|source| CalibrationError::Io { path: path.to_path_buf(), source })?;
+        let text = fs::read_to_string(path).map_err(|cause| ConfigFileError::read(path, cause))?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -408,8 +380,7 @@ impl CalibrationFile {
     /// `crc32` that does not match the bytes before it (cut, half-written, corrupted, edited);
     /// an unknown key or a wrong type; an invalid value ([`CalibrationFile::validate`]).
     pub fn from_toml(text: &str, source_name: &str) -> Result<Self, CalibrationError> {
-        let toml_err =
-            |e: toml::de::Error| CalibrationError::Toml { source_name: source_name.into(), message: e.to_string() };
+        let toml_err = |e: toml::de::Error| CalibrationError::from(ConfigFileError::toml(source_name, e));
         let incomplete = |problem: String| CalibrationError::Incomplete { source_name: source_name.into(), problem };
         let (body, end) = match split_end(text) {
             Some((body, end)) => (body, Some(end)),
@@ -429,19 +400,21 @@ impl CalibrationFile {
                 });
             }
             Some(other) => {
-                return Err(CalibrationError::Invalid {
-                    source_name: source_name.into(),
-                    key: "format".into(),
-                    problem: format!("unknown format {other:?}, expected {CALIBRATION_FORMAT:?}"),
-                });
+                return Err(ConfigFileError::invalid(
+                    source_name,
+                    "format",
+                    format!("unknown format {other:?}, expected {CALIBRATION_FORMAT:?}"),
+                )
+                .into());
             }
             None if end.is_none() => return Err(incomplete("no `format` key and no [end] table".into())),
             None => {
-                return Err(CalibrationError::Invalid {
-                    source_name: source_name.into(),
-                    key: "format".into(),
-                    problem: format!("missing, expected {CALIBRATION_FORMAT:?}"),
-                });
+                return Err(ConfigFileError::invalid(
+                    source_name,
+                    "format",
+                    format!("missing, expected {CALIBRATION_FORMAT:?}"),
+                )
+                .into());
             }
         }
         let Some(end) = end else { return Err(incomplete("no [end] table".into())) };
@@ -452,11 +425,7 @@ impl CalibrationFile {
             return Err(incomplete(format!("[end] crc32 {:?} does not match the content ({want:?})", end.crc32)));
         }
         let file: CalibrationFile = toml::from_str(body).map_err(toml_err)?;
-        file.validate().map_err(|(key, problem)| CalibrationError::Invalid {
-            source_name: source_name.into(),
-            key,
-            problem,
-        })?;
+        file.validate().map_err(|(key, problem)| ConfigFileError::invalid(source_name, key, problem))?;
         Ok(file)
     }
 
@@ -580,12 +549,8 @@ impl CalibrationFile {
     /// a temporary sibling (`<name>.partial-<pid>`, which the daemon does not read), flushed to
     /// disk, then renamed over `path`.
     pub fn save(&self, path: &Path) -> Result<(), CalibrationError> {
-        self.validate().map_err(|(key, problem)| CalibrationError::Invalid {
-            source_name: path.display().to_string(),
-            key,
-            problem,
-        })?;
-        let io_err = |source| CalibrationError::Io { path: path.to_path_buf(), source };
+        self.validate().map_err(|(key, problem)| ConfigFileError::invalid(path.display().to_string(), key, problem))?;
+        let io_err = |cause| CalibrationError::from(ConfigFileError::write(path, cause));
         let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
         tmp_name.push(format!(".partial-{}", std::process::id()));
         let tmp = path.with_file_name(tmp_name);
@@ -622,7 +587,7 @@ mod tests {
         // A constant that disagrees with the band is refused, naming the key.
         cal.thresholds.insert("stac_mmd".into(), 1.5 * band.max() + 1.0);
         match CalibrationFile::from_toml(&cal.to_toml(), "band.toml") {
-            Err(CalibrationError::Invalid { key, problem, .. }) => {
+            Err(CalibrationError::File(ConfigFileError::Invalid { key, problem, .. })) => {
                 assert_eq!(key, "thresholds.stac_mmd");
                 assert!(problem.contains("largest value"), "{problem}");
             }
@@ -718,7 +683,7 @@ mod tests {
         for cut in 0..text.len() - 1 {
             let e = CalibrationFile::from_toml(&text[..cut], "c.toml").unwrap_err();
             assert!(
-                matches!(e, CalibrationError::Incomplete { .. }) || matches!(e, CalibrationError::Toml { .. }),
+                matches!(e, CalibrationError::Incomplete { .. } | CalibrationError::File(ConfigFileError::Toml { .. })),
                 "cut at {cut}: {e}"
             );
         }

@@ -15,6 +15,7 @@
 
 pub mod baselines;
 pub mod calibration;
+pub mod config_file;
 pub mod episode;
 pub mod metrics;
 pub mod quantile;

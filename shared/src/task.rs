@@ -17,10 +17,11 @@
 //! The paper's three domains ship as presets ([`TaskConfig::preset`]).
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::config_file::ConfigFileError;
 use crate::score::Detector;
 use crate::stac::{BandwidthRule, GammaRule, GeometryError, OverlapGeometry, StacSettings};
 
@@ -115,19 +116,9 @@ impl TaskStac {
 /// Why a task file could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {
-    /// The file cannot be read.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    /// Not valid TOML, an unknown key, or a value of the wrong type (the message names the key).
-    #[error("{source_name}: {message}")]
-    Toml { source_name: String, message: String },
-    /// A key with an invalid value.
-    #[error("{source_name}: key `{key}`: {problem}")]
-    Invalid { source_name: String, key: String, problem: String },
+    /// The file cannot be read, is not valid TOML, or a key has an invalid value.
+    #[error(transparent)]
+    File(#[from] ConfigFileError),
     /// No preset of that name.
     #[error("no task preset named {name:?}; presets: {}", PRESETS.map(|p| p.0).join(", "))]
     UnknownPreset { name: String },
@@ -136,7 +127,7 @@ pub enum TaskError {
 impl TaskConfig {
     /// Reads and validates a task file.
     pub fn load(path: &Path) -> Result<Self, TaskError> {
-        let text = fs::read_to_string(path).map_err(|source| TaskError::Io { path: path.to_path_buf(), source })?;
+        let text = fs::read_to_string(path).map_err(|cause| ConfigFileError::read(path, cause))?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -149,13 +140,8 @@ impl TaskConfig {
 
     /// Parses and validates TOML text; `source_name` names it in errors.
     pub fn from_toml(text: &str, source_name: &str) -> Result<Self, TaskError> {
-        let config: TaskConfig = toml::from_str(text)
-            .map_err(|e| TaskError::Toml { source_name: source_name.into(), message: e.to_string() })?;
-        config.validate().map_err(|(key, problem)| TaskError::Invalid {
-            source_name: source_name.into(),
-            key,
-            problem,
-        })?;
+        let config: TaskConfig = toml::from_str(text).map_err(|e| ConfigFileError::toml(source_name, e))?;
+        config.validate().map_err(|(key, problem)| ConfigFileError::invalid(source_name, key, problem))?;
         Ok(config)
     }
 

@@ -19,6 +19,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
+use sentinel_core::config_file::ConfigFileError;
 use sentinel_core::vlm::PromptVariant;
 use serde::{Deserialize, Serialize};
 
@@ -334,19 +335,20 @@ impl Default for TaskVlmConfig {
 impl VlmConfig {
     /// Parses and validates a TOML document.
     pub fn from_toml_str(text: &str) -> Result<VlmConfig, VlmError> {
-        let config: VlmConfig = toml::from_str(text).map_err(|e| VlmError::Toml(e.to_string()))?;
-        config.validate()?;
-        Ok(config)
+        VlmConfig::parse(text, "inline text")
     }
 
     /// Reads, parses and validates a TOML file.
     pub fn load(path: &Path) -> Result<VlmConfig, VlmError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| VlmError::Io { path: path.display().to_string(), source })?;
-        VlmConfig::from_toml_str(&text).map_err(|e| match e {
-            VlmError::Toml(message) => VlmError::Toml(format!("{}: {message}", path.display())),
-            other => other,
-        })
+        let text = std::fs::read_to_string(path).map_err(|cause| ConfigFileError::read(path, cause))?;
+        VlmConfig::parse(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates `text`; `source_name` names it in parse errors.
+    fn parse(text: &str, source_name: &str) -> Result<VlmConfig, VlmError> {
+        let config: VlmConfig = toml::from_str(text).map_err(|e| ConfigFileError::toml(source_name, e))?;
+        config.validate()?;
+        Ok(config)
     }
 
     /// The settings of task `name`: its own table, else `[task]`.

@@ -26,17 +26,10 @@ pub enum VlmError {
     /// A bad configuration value.
     #[error(transparent)]
     Config(#[from] ConfigError),
-    /// The TOML did not parse (unknown key, wrong type); the message names the key.
+    /// The config file could not be read, or its TOML did not parse (unknown key, wrong type;
+    /// the message names the key).
     #[error("VLM config: {0}")]
-    Toml(String),
-    /// The config file could not be read.
-    #[error("VLM config: cannot read {path}: {source}")]
-    Io {
-        /// The file.
-        path: String,
-        /// Why.
-        source: std::io::Error,
-    },
+    File(#[from] sentinel_core::config_file::ConfigFileError),
     /// The environment variable named by `provider.api_key_env` is unset or empty.
     #[error("VLM config: environment variable `{env}` (provider.api_key_env) is unset or empty")]
     MissingApiKey {

@@ -137,7 +137,7 @@ impl ThresholdBand {
 }
 
 fn invalid(key: &str, problem: String) -> CalibrationError {
-    CalibrationError::Invalid { source_name: "calibration".into(), key: key.into(), problem }
+    crate::config_file::ConfigFileError::invalid("calibration", key, problem).into()
 }
 
 #[cfg(test)]
