@@ -61,14 +61,6 @@ impl ConfigFileError {
     pub fn invalid(source_name: impl Into<String>, key: impl Into<String>, problem: impl Into<String>) -> Self {
         ConfigFileError::Invalid { source_name: source_name.into(), key: key.into(), problem: problem.into() }
     }
-
-    /// The key at fault, when one is known.
-    pub fn key(&self) -> Option<&str> {
-        match self {
-            ConfigFileError::Invalid { key, .. } => Some(key),
-            _ => None,
-        }
-    }
 }
 
 #[cfg(test)]
@@ -82,7 +74,6 @@ mod tests {
         assert!(std::error::Error::source(&e).is_none(), "the cause is in the message only");
         let e = ConfigFileError::invalid("a.toml", "limits.max_batch", "must be >= 1");
         assert_eq!(e.to_string(), "a.toml: key `limits.max_batch`: must be >= 1");
-        assert_eq!(e.key(), Some("limits.max_batch"));
         let e = ConfigFileError::toml("a.toml", "unknown field `x`\n");
         assert_eq!(e.to_string(), "a.toml: unknown field `x`");
     }
