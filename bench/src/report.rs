@@ -49,6 +49,9 @@ pub struct Run {
     /// submit -> verdict ready).
     #[serde(default)]
     pub asynchronous: bool,
+    /// The daemon's `[compute] precompute` (files written before it existed: on).
+    #[serde(default = "yes")]
+    pub precompute: bool,
     /// Asynchronous runs: how long `submit` took to return.
     #[serde(default)]
     pub submit_us: Option<Percentiles>,
@@ -117,8 +120,18 @@ fn one() -> usize {
     1
 }
 
-fn mode_cell(asynchronous: bool) -> &'static str {
-    if asynchronous { "async" } else { "sync" }
+fn yes() -> bool {
+    true
+}
+
+/// `sync` or `async`, and `no precompute` when the daemon ran with `[compute] precompute = false`.
+pub fn mode_cell(run: &Run) -> &'static str {
+    match (run.asynchronous, run.precompute) {
+        (false, true) => "sync",
+        (true, true) => "async",
+        (false, false) => "sync, no precompute",
+        (true, false) => "async, no precompute",
+    }
 }
 
 fn cell(v: Option<f64>) -> String {
@@ -176,7 +189,7 @@ pub fn table(runs: &[Run]) -> String {
                 r.wake.clone(),
                 vlm_cell(r.vlm).into(),
                 r.threads.to_string(),
-                mode_cell(r.asynchronous).into(),
+                mode_cell(r).into(),
                 r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
                 r.clients.to_string(),
                 r.episodes_per_client.to_string(),
@@ -251,7 +264,7 @@ pub fn markdown_table(runs: &[Run]) -> String {
             r.wake,
             vlm_cell(r.vlm),
             r.threads,
-            mode_cell(r.asynchronous),
+            mode_cell(r),
             r.rate_hz.map_or("b2b".into(), |h| format!("{h} Hz")),
             r.clients,
             r.episodes_per_client,
@@ -287,10 +300,22 @@ fn find_variant<'a>(
     threads: usize,
     asynchronous: bool,
 ) -> Option<&'a Run> {
+    find_where(runs, config, client, clients, |r| {
+        r.threads == threads && r.asynchronous == asynchronous && r.precompute
+    })
+}
+
+/// The event-driven 10 Hz run of `config`, VLM off, that `matches`.
+fn find_where<'a>(
+    runs: &'a [Run],
+    config: &str,
+    client: &str,
+    clients: usize,
+    matches: impl Fn(&Run) -> bool,
+) -> Option<&'a Run> {
     runs.iter().find(|r| {
         !r.vlm
-            && r.threads == threads
-            && r.asynchronous == asynchronous
+            && matches(r)
             && r.config == config
             && r.client == client
             && r.clients == clients
@@ -367,9 +392,15 @@ pub fn targets(runs: &[Run]) -> Vec<Target> {
             .map_or("not measured".into(), |(a, t)| format!("added {:.0} us (round trip {:.0} us)", a.p99, t.p99)),
         met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
     });
+    // Judged on the default (precompute on); the run without it shows what the precompute costs.
+    let without = find_where(runs, "pusht", "rust", 64, |r| r.threads == 1 && !r.asynchronous && !r.precompute)
+        .and_then(|r| r.daemon_cpu_percent);
     out.push(Target {
         target: "pusht, 64 concurrent policies at 10 Hz: daemon < 25% of one core".into(),
-        measured: run.and_then(|r| r.daemon_cpu_percent).map_or("not measured".into(), |c| format!("{c:.1}%")),
+        measured: run.and_then(|r| r.daemon_cpu_percent).map_or("not measured".into(), |c| {
+            let without = without.map_or(String::new(), |w| format!(" ([compute] precompute = false: {w:.1}%)"));
+            format!("{c:.1}%{without}")
+        }),
         met: run.and_then(|r| r.daemon_cpu_percent).map(|c| c < 25.0),
     });
     out

@@ -110,6 +110,8 @@ pub struct Case {
     pub threads: usize,
     /// The client checks asynchronously (`submit`, then `verdict`).
     pub asynchronous: bool,
+    /// The daemon's `[compute] precompute` (idle loop time prepares each episode's next check).
+    pub precompute: bool,
 }
 
 /// The `[compute] threads` and sync / async variants every config runs in, Rust and Python.
@@ -154,6 +156,7 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         vlm: false,
         threads: 1,
         asynchronous: false,
+        precompute: true,
     };
     let mut cases = Vec::new();
     for &wake in wakes {
@@ -173,7 +176,10 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
             for &n in options.clients.iter().filter(|&&n| n > 1) {
                 let queries =
                     options.queries.unwrap_or(if options.quick { 20 } else { FULL_QUERIES.div_ceil(n).max(100) });
-                cases.push(rust(config, rate, n, 1, queries, wake));
+                // Many episodes: the precompute's extra CPU shows in the daemon's share of a core.
+                for precompute in [true, false] {
+                    cases.push(Case { precompute, ..rust(config, rate, n, 1, queries, wake) });
+                }
             }
         }
     }
@@ -344,7 +350,7 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     let vlm_config = provider.as_ref().map(|_| daemon_dir.join("vlm.toml"));
     let start_daemon = || -> Result<Daemon> {
         let mut config = processes::daemon_config(&prefix, case.wake, vlm_config.as_deref());
-        config.merge_toml(&format!("[compute]\nthreads = {}\n", case.threads))?;
+        config.merge_toml(&format!("[compute]\nthreads = {}\nprecompute = {}\n", case.threads, case.precompute))?;
         Ok(Launch::new(config, &daemon_dir).binary(&options.sentineld).spawn()?)
     };
     let with_log = |e: anyhow::Error| e.context(format!("sentineld log:\n{}", processes::daemon_log(&daemon_dir)));
@@ -444,6 +450,7 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
         in_process_numpy_us: None,
         threads: case.threads,
         asynchronous: case.asynchronous,
+        precompute: case.precompute,
         submit_us: Percentiles::of(&s.submit_us),
         daemon_cpu_percent: merged.cpu_percent,
         wake: case.wake.config_value().into(),
@@ -465,7 +472,7 @@ fn panel(run: &Run, merged: &Merged, in_process: Option<&[f64]>) -> Panel {
             run.clients,
             run.wake,
             run.threads,
-            if run.asynchronous { "async" } else { "sync" },
+            crate::report::mode_cell(run),
             if run.vlm { ", VLM on" } else { "" }
         ),
         series: vec![
@@ -547,6 +554,7 @@ pub fn run(options: &Options) -> Result<Report> {
                                 vlm: false,
                                 threads,
                                 asynchronous,
+                                precompute: true,
                             });
                         }
                     }
@@ -616,6 +624,7 @@ pub fn run(options: &Options) -> Result<Report> {
                 vlm: false,
                 threads: 1,
                 asynchronous: false,
+                precompute: true,
             };
             let sklearn = times.sklearn.get(name).map(Vec::as_slice);
             let mut run = summarise(&case, &Merged::default(), sklearn, Some(note.clone()));

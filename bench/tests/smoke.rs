@@ -72,7 +72,8 @@ fn tiny_run_writes_the_report() {
     }
 
     // The Rust cases: 10 Hz x1 (2 episodes) with 1 and 2 compute threads, sync and async, back
-    // to back x1, 10 Hz x2 (one episode each), and 10 Hz x1 again with the VLM monitor on.
+    // to back x1, 10 Hz x2 (one episode each) with the daemon's precompute on and off, and
+    // 10 Hz x1 again with the VLM monitor on.
     let rust: Vec<&Value> = runs.iter().filter(|r| r["client"] == "rust").collect();
     let shapes: Vec<(Option<f64>, u64, u64, bool)> = rust
         .iter()
@@ -84,20 +85,31 @@ fn tiny_run_writes_the_report() {
     let paced = (Some(10.0), 1, 8, false);
     assert_eq!(
         shapes,
-        vec![paced, paced, paced, paced, (None, 1, 4, false), (Some(10.0), 2, 8, false), (Some(10.0), 1, 8, true)],
+        vec![
+            paced,
+            paced,
+            paced,
+            paced,
+            (None, 1, 4, false),
+            (Some(10.0), 2, 8, false),
+            (Some(10.0), 2, 8, false),
+            (Some(10.0), 1, 8, true)
+        ],
         "{report}"
     );
     let variants: Vec<(u64, bool)> =
         rust[..4].iter().map(|r| (r["threads"].as_u64().unwrap(), r["asynchronous"].as_bool().unwrap())).collect();
     assert_eq!(variants, vec![(1, false), (1, true), (2, false), (2, true)], "{report}");
+    let precompute: Vec<bool> = rust.iter().map(|r| r["precompute"].as_bool().unwrap()).collect();
+    assert_eq!(precompute, vec![true, true, true, true, true, true, false, true], "{report}");
     for run in &rust {
         // Only asynchronous runs time their submits.
         assert_eq!(percentiles(run, "submit_us").is_some(), run["asynchronous"] == true, "{run}");
     }
     // With the VLM on, the daemon asked the local model server, and every request was well formed.
-    let pacing = rust[6]["pacing"].as_str().unwrap();
+    let pacing = rust[7]["pacing"].as_str().unwrap();
     assert!(pacing.contains(" 0 rejected") && !pacing.contains(": 0 VLM requests"), "{pacing}");
-    assert_eq!(rust[6]["note"], Value::Null, "{}", rust[6]);
+    assert_eq!(rust[7]["note"], Value::Null, "{}", rust[7]);
     for run in &rust {
         assert_eq!(run["config"], "pusht");
         assert!(run["note"].is_null(), "{run}");

@@ -1,10 +1,11 @@
 //! Finding episodes under the paths given, and scoring many of them in parallel with a progress bar.
 //! A bad episode is listed with its error; the others are still processed.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use sentinel_core::episode::{ACTIONS_FILE, Episode, EpisodeMeta, META_FILE};
+use sentinel_core::episode::{Episode, EpisodeMeta};
+use sentinel_core::episode_search::find_episodes;
 use sentinel_core::score::{EpisodeScores, score_many};
 
 use crate::settings::Setup;
@@ -36,63 +37,11 @@ pub struct Scored {
     pub scores: EpisodeScores,
 }
 
-/// Whether a directory holds an episode (or what is left of one).
-fn is_episode_dir(dir: &Path) -> bool {
-    dir.join(META_FILE).exists() || dir.join(ACTIONS_FILE).exists()
-}
-
-/// Directories being written by `Episode::save_atomic`.
-fn is_partial(dir: &Path) -> bool {
-    dir.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains(".partial-"))
-}
-
-fn walk(dir: &Path, found: &mut Vec<PathBuf>, failures: &mut Vec<Failure>) {
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) => {
-            failures.push(Failure { path: dir.to_path_buf(), error: format!("cannot list directory: {e}") });
-            return;
-        }
-    };
-    let mut dirs: Vec<PathBuf> =
-        entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir() && !is_partial(p)).collect();
-    dirs.sort();
-    for d in dirs {
-        if is_episode_dir(&d) {
-            found.push(d);
-        } else {
-            walk(&d, found, failures);
-        }
-    }
-}
-
-/// The episode directories named by `inputs`: each is an episode directory, or a folder
-/// searched recursively for them. Sorted within each folder; duplicates removed.
+/// The episode directories named by `inputs` ([`find_episodes`]), and the inputs that gave
+/// none as failures.
 pub fn discover(inputs: &[PathBuf]) -> (Vec<PathBuf>, Vec<Failure>) {
-    let mut found = Vec::new();
-    let mut failures = Vec::new();
-    for input in inputs {
-        if !input.exists() {
-            failures.push(Failure { path: input.clone(), error: "does not exist".into() });
-        } else if !input.is_dir() {
-            failures
-                .push(Failure { path: input.clone(), error: "is not a directory (an episode is a directory)".into() });
-        } else if is_episode_dir(input) {
-            found.push(input.clone());
-        } else {
-            let before = found.len();
-            walk(input, &mut found, &mut failures);
-            if found.len() == before {
-                failures.push(Failure {
-                    path: input.clone(),
-                    error: format!("no episodes found (no directory with {META_FILE} in it or below)"),
-                });
-            }
-        }
-    }
-    let mut seen = std::collections::HashSet::new();
-    found.retain(|p| seen.insert(p.canonicalize().unwrap_or_else(|_| p.clone())));
-    (found, failures)
+    let (found, none) = find_episodes(inputs);
+    (found, none.into_iter().map(|n| Failure { path: n.path, error: n.problem }).collect())
 }
 
 /// A progress bar over `n` episodes on stderr (hidden when stderr is not a terminal).

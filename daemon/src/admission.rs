@@ -145,7 +145,7 @@ mod tests {
 
     #[test]
     fn default_budgets_admit_the_paper_and_the_bench_and_refuse_the_audit() {
-        let limits = DaemonConfig::builtin().limits;
+        let limits = DaemonConfig::default().limits;
         // (B, h, k, |A| kept, D): pusht, close_box, push_chair, vla_stress at B = 64 and 256.
         for (b, h, a, d) in
             [(256, 16, 2, 16), (32, 16, 14, 12 * 12), (256, 16, 7, 12 * 6), (64, 50, 32, 800), (256, 50, 32, 800)]

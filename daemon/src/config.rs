@@ -1,16 +1,18 @@
-//! `sentineld.toml`: serde data with an embedded default, validated once at start-up.
+//! `sentineld.toml`: serde data whose defaults are the sections' `impl Default` (the values of
+//! the shipped `config/sentineld.toml`, proven equal by a test), validated once at start-up.
 
 use std::path::{Path, PathBuf};
 
 use sentinel_core::config_file::ConfigFileError;
 use sentinel_core::wire::{MAX_SCALARS, ServiceNames};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
-/// The default configuration, also shipped as `config/sentineld.toml`.
+/// The shipped `config/sentineld.toml`: every key with its default value and its documentation
+/// (`sentineld --print-default-config`). It parses to exactly [`DaemonConfig::default`].
 pub const DEFAULT_CONFIG: &str = include_str!("../../config/sentineld.toml");
 
 /// How the daemon waits for requests.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum WakeMode {
     /// WaitSet, woken by client notifications.
@@ -20,8 +22,8 @@ pub enum WakeMode {
 }
 
 /// `[service]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ServiceConfig {
     /// Service-name prefix.
     pub prefix: String,
@@ -44,9 +46,25 @@ pub struct ServiceConfig {
     pub runtime_dir: PathBuf,
 }
 
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            prefix: "sentinel".into(),
+            wake: WakeMode::Event,
+            max_clients: 128,
+            max_episodes: 256,
+            tick_ms: 100,
+            liveness_ms: 250,
+            idle_timeout_s: 600.0,
+            held_requests_per_client: 8,
+            runtime_dir: PathBuf::new(),
+        }
+    }
+}
+
 /// `[limits]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LimitsConfig {
     /// Largest B.
     pub max_batch: usize,
@@ -68,9 +86,25 @@ pub struct LimitsConfig {
     pub max_open_bytes: u64,
 }
 
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig {
+            max_batch: 1024,
+            max_horizon: 256,
+            max_action_dim: 64,
+            max_scalars: MAX_SCALARS,
+            max_frame_bytes: 8 << 20,
+            compute_history: 4096,
+            max_check_madds: 500_000_000,
+            max_episode_bytes: 256 << 20,
+            max_open_bytes: 1 << 30,
+        }
+    }
+}
+
 /// `[tasks]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TasksConfig {
     /// Task settings folder ("" none).
     pub dir: PathBuf,
@@ -80,9 +114,15 @@ pub struct TasksConfig {
     pub reload_poll_s: f64,
 }
 
+impl Default for TasksConfig {
+    fn default() -> Self {
+        TasksConfig { dir: "config/tasks".into(), calibration_dir: "calibration".into(), reload_poll_s: 2.0 }
+    }
+}
+
 /// `[recording]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RecordingConfig {
     /// Recording folder ("" none).
     pub dir: PathBuf,
@@ -100,8 +140,22 @@ pub struct RecordingConfig {
     pub max_age_s: f64,
 }
 
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        RecordingConfig {
+            dir: PathBuf::new(),
+            tasks: vec!["*".into()],
+            frames: true,
+            queue: 64,
+            buffer_bytes: 8 << 20,
+            max_total_bytes: 20 << 30,
+            max_age_s: 0.0,
+        }
+    }
+}
+
 /// How the VLM monitor's alarm combines with STAC's.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Combine {
     /// Alarm when STAC or the VLM alarms (the paper's Sentinel).
@@ -112,8 +166,8 @@ pub enum Combine {
 
 /// `[vlm.tasks.NAME]` of `sentineld.toml`: per-task overrides of `[vlm]` (the VLM monitor's own
 /// per-task settings are `[tasks.NAME]` of its file, `sentinel_vlm::TaskVlmConfig`).
-#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SentineldVlmTaskSection {
     /// Overrides `vlm.combine`.
     pub combine: Option<Combine>,
@@ -123,8 +177,8 @@ pub struct SentineldVlmTaskSection {
 
 /// `[vlm]` of `sentineld.toml`: whether and how the daemon runs the VLM task-progress monitor
 /// (the monitor's own settings are in the file `config` names, `sentinel_vlm::VlmConfig`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SentineldVlmSection {
     /// The VLM monitor's configuration file (`docs/vlm.md`; "" none: no VLM monitor).
     pub config: PathBuf,
@@ -141,8 +195,21 @@ pub struct SentineldVlmSection {
     /// Ended episodes whose answers stay retrievable by clients.
     pub keep_ended: usize,
     /// Per-task overrides.
-    #[serde(default)]
     pub tasks: std::collections::BTreeMap<String, SentineldVlmTaskSection>,
+}
+
+impl Default for SentineldVlmSection {
+    fn default() -> Self {
+        SentineldVlmSection {
+            config: PathBuf::new(),
+            combine: Combine::Or,
+            references_dir: PathBuf::new(),
+            reference_episodes: 4,
+            answer_wait_s: 120.0,
+            keep_ended: 64,
+            tasks: std::collections::BTreeMap::new(),
+        }
+    }
 }
 
 impl SentineldVlmSection {
@@ -153,8 +220,8 @@ impl SentineldVlmSection {
 }
 
 /// `[metrics]`: the opt-in Prometheus endpoint (`docs/metrics.md`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MetricsConfig {
     /// `IP:PORT` the HTTP endpoint `/metrics` listens on ("": no endpoint, the default).
     pub listen: String,
@@ -166,6 +233,12 @@ pub struct MetricsConfig {
     pub max_tasks: usize,
 }
 
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        MetricsConfig { listen: String::new(), max_connections: 4, timeout_s: 5.0, max_tasks: 64 }
+    }
+}
+
 impl MetricsConfig {
     /// The address to listen on, when the endpoint is on (validated at start-up).
     pub fn address(&self) -> Option<std::net::SocketAddr> {
@@ -173,25 +246,43 @@ impl MetricsConfig {
     }
 }
 
-/// `[compute]`: the threads a check's STAC computation is split over (`docs/sentineld.md`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// `[compute]`: the threads a check's STAC computation is split over, and whether idle loop
+/// time precomputes each episode's next query (`docs/sentineld.md`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ComputeConfig {
     /// Threads per check, the event-loop thread included (1: no pool, the loop thread alone).
     pub threads: usize,
+    /// Whether the loop, when it finds nothing to serve, precomputes what each episode's next
+    /// check needs from its last batch alone (shorter checks, some more CPU per check).
+    pub precompute: bool,
+}
+
+impl Default for ComputeConfig {
+    fn default() -> Self {
+        ComputeConfig { threads: 1, precompute: true }
+    }
 }
 
 /// `[log]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LogConfig {
     /// tracing env filter.
     pub filter: String,
 }
 
-/// The whole configuration. Every section may be left out of a user file; missing keys of a
-/// section take the built-in default.
-#[derive(Debug, Clone, PartialEq)]
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig { filter: "info".into() }
+    }
+}
+
+/// The whole configuration. Every section may be left out of a user file, and every key of a
+/// section: what is left out takes the section's `impl Default`, the value in
+/// [`DEFAULT_CONFIG`].
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DaemonConfig {
     /// `[service]`.
     pub service: ServiceConfig,
@@ -211,25 +302,7 @@ pub struct DaemonConfig {
     pub compute: ComputeConfig,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawConfig {
-    service: ServiceConfig,
-    limits: LimitsConfig,
-    tasks: TasksConfig,
-    recording: RecordingConfig,
-    log: LogConfig,
-    vlm: SentineldVlmSection,
-    metrics: MetricsConfig,
-    compute: ComputeConfig,
-}
-
 impl DaemonConfig {
-    /// The built-in default.
-    pub fn builtin() -> DaemonConfig {
-        Self::parse(DEFAULT_CONFIG, "built-in default").expect("the embedded default configuration is valid")
-    }
-
     /// Reads and validates a file; keys it leaves out keep their default. Relative paths the
     /// file sets ([`RELATIVE_PATH_KEYS`]) are taken relative to the file's folder.
     pub fn load(path: &Path) -> Result<DaemonConfig, ConfigFileError> {
@@ -239,42 +312,22 @@ impl DaemonConfig {
         Self::parse_in(&text, &path.display().to_string(), Some(folder))
     }
 
-    /// Parses TOML text layered over the default, then validates it. Relative paths stay
-    /// relative to the working directory (as in the built-in default).
+    /// Parses TOML text (keys it leaves out keep their default), then validates it. Relative
+    /// paths stay relative to the working directory (as in the default).
     pub fn parse(text: &str, origin: &str) -> Result<DaemonConfig, ConfigFileError> {
         Self::parse_in(text, origin, None)
     }
 
     /// [`DaemonConfig::parse`], with the relative paths `text` sets for
     /// [`RELATIVE_PATH_KEYS`] joined onto `folder` when there is one. Keys `text` leaves out
-    /// keep the built-in default's value, relative to the working directory.
+    /// keep the default's value, relative to the working directory.
     pub fn parse_in(text: &str, origin: &str, folder: Option<&Path>) -> Result<DaemonConfig, ConfigFileError> {
         let parse_err = |cause: toml::de::Error| ConfigFileError::toml(origin, cause);
-        let mut merged: toml::Table = DEFAULT_CONFIG.parse().map_err(parse_err)?;
         let mut user: toml::Table = text.parse().map_err(parse_err)?;
         if let Some(folder) = folder {
             resolve_relative_paths(&mut user, folder);
         }
-        for (section, value) in user {
-            match (merged.get_mut(&section), value) {
-                (Some(toml::Value::Table(base)), toml::Value::Table(over)) => base.extend(over),
-                // Unknown sections and non-table values go through so serde names them.
-                (_, value) => {
-                    merged.insert(section, value);
-                }
-            }
-        }
-        let raw: RawConfig = toml::Value::Table(merged).try_into().map_err(parse_err)?;
-        let config = DaemonConfig {
-            service: raw.service,
-            limits: raw.limits,
-            tasks: raw.tasks,
-            recording: raw.recording,
-            log: raw.log,
-            vlm: raw.vlm,
-            metrics: raw.metrics,
-            compute: raw.compute,
-        };
+        let config: DaemonConfig = toml::Value::Table(user).try_into().map_err(parse_err)?;
         config.validate(origin)?;
         Ok(config)
     }
@@ -449,8 +502,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn builtin_default_parses_and_documents_every_key() {
-        let c = DaemonConfig::builtin();
+    fn the_shipped_file_parses_to_the_default() {
+        let shipped = DaemonConfig::parse(DEFAULT_CONFIG, "config/sentineld.toml").unwrap();
+        assert_eq!(shipped, DaemonConfig::default(), "config/sentineld.toml and the impl Default values differ");
+    }
+
+    #[test]
+    fn the_shipped_file_documents_every_key() {
+        // Every key of the code's default, with its value, is written out in the shipped file
+        // (and no other: unknown keys are refused).
+        let shipped: toml::Table = DEFAULT_CONFIG.parse().unwrap();
+        let mut code = toml::Table::try_from(DaemonConfig::default()).unwrap();
+        // `[vlm.tasks.NAME]` tables are examples (commented out): none by default.
+        let vlm = code.get_mut("vlm").and_then(toml::Value::as_table_mut).unwrap();
+        assert_eq!(vlm.remove("tasks"), Some(toml::Value::Table(toml::Table::new())));
+        assert_eq!(code, shipped);
+        let c = DaemonConfig::default();
         assert_eq!(c.service.prefix, "sentinel");
         assert_eq!(c.service.wake, WakeMode::Event);
         assert_eq!(c.limits.max_scalars, MAX_SCALARS);
@@ -504,14 +571,14 @@ mod tests {
         assert_eq!(c.vlm.tasks["pusht"].references_dir.as_deref(), Some(folder.join("p").as_path()));
         assert_eq!(c.vlm.tasks["close_box"].references_dir, None);
 
-        // Keys the file leaves out keep the built-in default, relative to the working
+        // Keys the file leaves out keep the default, relative to the working
         // directory; an empty path stays "none".
         std::fs::write(&path, "[recording]\ndir = \"\"\n").unwrap();
         let c = DaemonConfig::load(&path).unwrap();
-        let builtin = DaemonConfig::builtin();
-        assert_eq!(builtin.tasks.dir, Path::new("config/tasks"));
-        assert_eq!(c.tasks.dir, builtin.tasks.dir);
-        assert_eq!(c.tasks.calibration_dir, builtin.tasks.calibration_dir);
+        let default = DaemonConfig::default();
+        assert_eq!(default.tasks.dir, Path::new("config/tasks"));
+        assert_eq!(c.tasks.dir, default.tasks.dir);
+        assert_eq!(c.tasks.calibration_dir, default.tasks.calibration_dir);
         assert_eq!(c.recording.dir, Path::new(""));
 
         // A file named relative to the working directory still resolves against its folder.
@@ -560,14 +627,16 @@ mod tests {
         assert!(e.contains("listn"), "{e}");
         let c = DaemonConfig::parse("[metrics]\nlisten = \"[::1]:9464\"", "f.toml").unwrap();
         assert_eq!(c.metrics.address(), Some("[::1]:9464".parse().unwrap()));
-        assert_eq!(DaemonConfig::builtin().metrics.address(), None, "off by default");
+        assert_eq!(DaemonConfig::default().metrics.address(), None, "off by default");
         for bad in ["0", "257"] {
             let e = DaemonConfig::parse(&format!("[compute]\nthreads = {bad}"), "f.toml").unwrap_err().to_string();
             assert!(e.contains("compute.threads") && e.contains("f.toml"), "{bad}: {e}");
         }
         let e = DaemonConfig::parse("[compute]\nthread = 2", "f.toml").unwrap_err().to_string();
         assert!(e.contains("thread"), "{e}");
-        assert_eq!(DaemonConfig::builtin().compute.threads, 1);
+        assert_eq!(DaemonConfig::default().compute.threads, 1);
+        assert!(DaemonConfig::default().compute.precompute);
+        assert!(!DaemonConfig::parse("[compute]\nprecompute = false", "f.toml").unwrap().compute.precompute);
         assert_eq!(DaemonConfig::parse("[compute]\nthreads = 2", "f.toml").unwrap().compute.threads, 2);
     }
 }

@@ -88,6 +88,9 @@ pub struct EpisodeState {
     pub check_origin: Option<UniqueClientId>,
     /// What the episode has counted (alarms for `STATUS_DETAIL`, its Prometheus series).
     pub record: EpisodeRecord,
+    /// Whether the daemon's queue of idle-time work holds this episode
+    /// ([`EpisodeState::prepare_next`] is due).
+    pub prepare_queued: bool,
 }
 
 /// Who and what an episode is, from BEGIN.
@@ -156,6 +159,7 @@ impl EpisodeState {
             last_verdict: Verdict::default(),
             check_origin: None,
             record,
+            prepare_queued: false,
         }
     }
 
@@ -324,8 +328,8 @@ impl EpisodeState {
         (was_held, false)
     }
 
-    /// Off the critical path, once query t's verdict is sent and its batch kept
-    /// ([`EpisodeState::keep_previous`]): precomputes what scoring query t+1 needs from batch t
+    /// Off the critical path, when the daemon has nothing else to serve after query t's
+    /// verdict was sent and its batch kept ([`EpisodeState::keep_previous`]): precomputes what scoring query t+1 needs from batch t
     /// alone (STAC's tail terms, [`StacWorkspace::prepare_next`]), so the next check computes
     /// only the terms that need the new batch. A failure here only means the next check takes
     /// the full path (which reports any error).

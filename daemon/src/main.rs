@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::Parser;
 use sentineld::config::{DEFAULT_CONFIG, DaemonConfig};
 use sentineld::fds;
-use sentineld::server::{SignalFlags, run};
+use sentineld::server::{SignalFlags, StartError, run};
 
 /// Sentinel's daemon: runtime failure monitoring of generative robot policies.
 #[derive(Parser, Debug)]
@@ -49,16 +49,22 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("sentineld: {e:#}");
-            ExitCode::FAILURE
+            if is_config_error(&e) { ExitCode::from(EXIT_CONFIG) } else { ExitCode::FAILURE }
         }
     }
+}
+
+/// Whether a start-up failure is a configuration file's fault: the VLM monitor's file, read
+/// when the daemon starts the monitor.
+fn is_config_error(e: &anyhow::Error) -> bool {
+    matches!(e.downcast_ref::<StartError>(), Some(StartError::Vlm(v)) if v.is_config_file())
 }
 
 /// The configuration `--config` (or the built-in default) and `--prefix` give.
 fn load_config(args: &Args) -> Result<DaemonConfig, sentinel_core::config_file::ConfigFileError> {
     let mut config = match &args.config {
         Some(path) => DaemonConfig::load(path)?,
-        None => DaemonConfig::builtin(),
+        None => DaemonConfig::default(),
     };
     if let Some(prefix) = &args.prefix {
         let text = format!("[service]\nprefix = {}", toml::Value::String(prefix.clone()));

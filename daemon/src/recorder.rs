@@ -904,13 +904,17 @@ mod tests {
         assert!(per_block > 1 && per_block < 100);
         for q in 0..100 {
             // Paced like a policy: the writer has handed a block back before the next is due.
-            if (q as usize).is_multiple_of(per_block) {
+            // Waited for before every query, not only at query-block boundaries: the frames
+            // fill their part of a block at their own pace, and a full one flushes it too.
+            let handed_back = |rec: &Recording| {
                 while lock(&rec.pool).is_empty() {
                     std::thread::sleep(Duration::from_millis(1));
                 }
-            }
+            };
+            handed_back(&rec);
             let batch = vec![q as f32; 96];
             rec.push_query(&batch, Some(&batch[..12]), &[]);
+            handed_back(&rec);
             rec.push_frame(2, 2, 3, q, FramePixels::Borrowed(&[q as u8; 12]));
         }
         assert!(!rec.failed());

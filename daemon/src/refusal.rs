@@ -78,7 +78,7 @@ mod tests {
         let r = Refusal::check_protocol(PROTOCOL_VERSION + 1).unwrap_err();
         assert_eq!(r.wire_code(), sentinel_core::wire::error_code::PROTOCOL_VERSION);
         assert_eq!(r.message, format!("client speaks protocol {}, sentineld {PROTOCOL_VERSION}", PROTOCOL_VERSION + 1));
-        let limits = crate::config::DaemonConfig::builtin().limits;
+        let limits = crate::config::DaemonConfig::default().limits;
         assert_eq!(Refusal::check_limits(&limits, 2, 2, 1, 0), Ok(()));
         let r = Refusal::check_limits(&limits, 2, limits.max_horizon + 1, limits.max_action_dim + 1, 0).unwrap_err();
         assert_eq!(r.code, ErrorCode::LimitExceeded);

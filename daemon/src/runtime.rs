@@ -373,7 +373,7 @@ mod tests {
     fn private_domain_is_created_owner_only_and_keeps_its_prefix() {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rt");
-        let mut service = crate::config::DaemonConfig::builtin().service;
+        let mut service = crate::config::DaemonConfig::default().service;
         service.runtime_dir = dir.clone();
         let mut first = Runtime::prepare(&service).unwrap();
         let node = first.create_node("runtime-test").unwrap();
@@ -402,7 +402,7 @@ mod tests {
     #[test]
     fn the_global_segment_of_a_private_domain_is_owner_only() {
         let tmp = tempfile::tempdir().unwrap();
-        let mut service = crate::config::DaemonConfig::builtin().service;
+        let mut service = crate::config::DaemonConfig::default().service;
         service.runtime_dir = tmp.path().join("rt");
         let mut runtime = Runtime::prepare(&service).unwrap();
         let node = runtime.create_node("runtime-test").unwrap();

@@ -1,7 +1,7 @@
 //! The event loop: each wake-up receives and serves control requests, checks, frames and
 //! VLM requests fairly; housekeeping and shutdown. The requests are served in rooms of their
-//! own: [`control`] (HELLO, END, STATUS, BYE, the vlm service), [`begin`] (BEGIN's steps),
-//! [`catalog_policy`] (what BEGIN decides from the task catalog) and [`check`] (the check and
+//! own: `control` (HELLO, END, STATUS, BYE, the vlm service), `begin` (BEGIN's steps),
+//! `catalog_policy` (what BEGIN decides from the task catalog) and `check` (the check and
 //! frame path). Every refusal is a [`crate::refusal::Refusal`].
 
 mod begin;
@@ -9,7 +9,7 @@ mod catalog_policy;
 mod check;
 mod control;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -91,6 +91,9 @@ pub struct Daemon {
     pending_checks: Vec<CheckRequest>,
     /// Control requests received in this wake-up.
     pending_control: Vec<ControlRequestIn>,
+    /// Episodes whose next query's precompute is due, oldest verdict first (preallocated for
+    /// every open episode; each is queued once, see `EpisodeState::prepare_queued`).
+    awaiting_prepare: VecDeque<u64>,
     /// Checks dropped unserved because their client had given up on them.
     checks_abandoned: u64,
     /// Alarms per task (STATUS_DETAIL), and per open episode what already alarmed.
@@ -195,6 +198,7 @@ impl Daemon {
             "sentineld ready"
         );
         let (pending_checks, pending_control) = (ports.max_pending_checks, ports.max_pending_control);
+        let max_episodes = config.service.max_episodes;
         let daemon = Daemon {
             compute,
             history: ComputeHistory::new(config.limits.compute_history),
@@ -219,6 +223,7 @@ impl Daemon {
             vlm,
             pending_checks: Vec::with_capacity(pending_checks),
             pending_control: Vec::with_capacity(pending_control),
+            awaiting_prepare: VecDeque::with_capacity(max_episodes),
             checks_abandoned: 0,
             alarms: crate::alarm_counts::AlarmCounts::default(),
             metrics,
@@ -249,10 +254,29 @@ impl Daemon {
                 round += 1;
             }
             if round == 0 {
+                // Idle: one episode's precompute, then look for requests again, so a request
+                // arriving meanwhile waits for at most one.
+                if !self.shutting_down && self.prepare_one() {
+                    continue;
+                }
                 return served;
             }
             served += round;
         }
+    }
+
+    /// Runs the oldest due precompute ([`EpisodeState::prepare_next`]); false when none is due.
+    /// An episode that ended meanwhile is skipped; one whose next check came first took the
+    /// full path and is prepared for the check after it.
+    fn prepare_one(&mut self) -> bool {
+        while let Some(id) = self.awaiting_prepare.pop_front() {
+            if let Some(episode) = self.episodes.get_mut(&id) {
+                episode.prepare_queued = false;
+                episode.prepare_next();
+                return true;
+            }
+        }
+        false
     }
 
     /// Receives every waiting control request, then serves them in arrival order.

@@ -20,13 +20,31 @@ use crate::refusal::Refusal;
 #[derive(Debug, thiserror::Error)]
 pub enum VlmStartError {
     /// The VLM config file, its key variable, or the runtime.
-    #[error("vlm.config {path}: {source}")]
+    #[error("{}", monitor_message(path, cause))]
     Monitor {
         /// The VLM config file.
         path: PathBuf,
-        /// The cause (names the bad key or the unset variable).
-        source: VlmError,
+        /// The cause (names the bad key or the unset variable): part of the message, not a
+        /// `source`, so that the daemon's one-line report (the chain joined by `: `) says it once.
+        cause: VlmError,
     },
+}
+
+impl VlmStartError {
+    /// Whether the VLM config file itself is at fault (unreadable, bad TOML, a bad value): a
+    /// configuration error, like a bad `sentineld.toml`.
+    pub fn is_config_file(&self) -> bool {
+        matches!(self, VlmStartError::Monitor { cause: VlmError::File(_), .. })
+    }
+}
+
+/// `vlm.config: ` and the cause, which names the file when it is the file's fault; else the
+/// file first.
+fn monitor_message(path: &Path, cause: &VlmError) -> String {
+    match cause {
+        VlmError::File(e) => format!("vlm.config: {e}"),
+        other => format!("vlm.config {}: {other}", path.display()),
+    }
 }
 
 /// The daemon's VLM monitor and what it shares between episodes.
@@ -51,7 +69,7 @@ impl VlmHub {
     /// variable it names), and reads the reference frames of every task whose prompts need them.
     pub fn start(section: &SentineldVlmSection, recording_dir: Option<&Path>) -> Result<Option<VlmHub>, VlmStartError> {
         let Some(path) = crate::config::optional_dir(&section.config) else { return Ok(None) };
-        let err = |source| VlmStartError::Monitor { path: path.to_path_buf(), source };
+        let err = |cause| VlmStartError::Monitor { path: path.to_path_buf(), cause };
         let config = VlmConfig::load(path).map_err(err)?;
         let references = load_references(&config, section, recording_dir);
         let monitor = VlmMonitor::start(config).map_err(err)?;

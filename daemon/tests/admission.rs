@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use sentinel_client::{ClientError, ConnectOptions, EpisodeSpec, Monitor};
+use sentinel_core::quantile::nearest_rank;
 use sentinel_core::wire::{CheckHeader, ControlRequest, ErrorCode, decode_text, encode_text, error_code, op};
 
 fn connect(prefix: &str, timeout: Duration) -> Monitor {
@@ -93,10 +94,6 @@ fn the_open_episodes_memory_budget_is_shared_and_released_at_end() {
     drop((first, third));
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() as f64 - 1.0) * p).round() as usize]
-}
-
 #[test]
 fn a_bystander_sees_no_timeouts_next_to_the_largest_admissible_episode() {
     // The default budget (limits.max_check_madds = 5e8) is sized for optimised builds; a debug
@@ -162,15 +159,15 @@ fn a_bystander_sees_no_timeouts_next_to_the_largest_admissible_episode() {
         sentineld::admission::check_madds(b as u64, 800) as f64,
         budget as f64,
         compute.len(),
-        percentile(&compute, 0.5),
+        nearest_rank(&compute, 0.5),
         compute[compute.len() - 1]
     );
     eprintln!(
         "bystander pusht 10 Hz: {} answered, round trip ms p50 {:.1}, p90 {:.1}, p99 {:.1}, max {:.1}; {timeouts} timeouts (2 s), {errors} errors",
         latency_ms.len(),
-        percentile(&latency_ms, 0.5),
-        percentile(&latency_ms, 0.9),
-        percentile(&latency_ms, 0.99),
+        nearest_rank(&latency_ms, 0.5),
+        nearest_rank(&latency_ms, 0.9),
+        nearest_rank(&latency_ms, 0.99),
         latency_ms[latency_ms.len() - 1]
     );
     assert_eq!((timeouts, errors), (0, 0));

@@ -1,11 +1,12 @@
 //! How `sentineld` reports a bad configuration: one clean message naming the key and the file,
 //! exit status 2, no backtrace even with `RUST_BACKTRACE=1` (none of these daemons gets as far
-//! as creating a service); and how it reads relative paths of its config file.
+//! as creating a service; a bad VLM config is refused as the VLM monitor starts, before the
+//! services); and how it reads relative paths of its config file.
 
 mod common;
 
-use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 fn sentineld_with(config: &Path) -> Output {
@@ -58,39 +59,56 @@ fn a_missing_file_is_one_line() {
 }
 
 #[test]
+fn a_bad_vlm_config_names_its_file_and_key_once() {
+    // Refused when the daemon starts its VLM monitor: a configuration error (exit 2) like a
+    // bad sentineld.toml, one line whose causes are each said once.
+    let dir = tempfile::tempdir().unwrap();
+    let vlm = dir.path().join("vlm.toml");
+    std::fs::write(&vlm, "[provider]\nkind = \"openai\"\nmodel = \"m\"\napi_key_env = \"K\"\n[task]\nnu = 0\n")
+        .unwrap();
+    let path = dir.path().join("sentineld.toml");
+    let prefix = common::unique_prefix("badvlm");
+    let text = format!(
+        "[service]\nprefix = \"{prefix}\"\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[vlm]\nconfig = \"vlm.toml\"\n"
+    );
+    std::fs::write(&path, text).unwrap();
+    let out = sentineld_with(&path);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    let line = err.lines().find(|l| l.starts_with("sentineld: ")).unwrap_or_else(|| panic!("{err}"));
+    let want = format!("sentineld: vlm.config: {}: key `task.nu`: must be at least 1", vlm.display());
+    assert_eq!(line, want, "{err}");
+    assert_eq!(line.matches(&vlm.display().to_string()).count(), 1, "the file is named once: {line}");
+    assert_eq!(line.matches("task.nu").count(), 1, "the key is named once: {line}");
+    assert!(!err.contains("backtrace") && !err.contains("Caused by"), "{err}");
+}
+
+#[test]
 fn a_missing_tasks_dir_is_resolved_against_the_config_file_and_warned_about() {
     let dir = tempfile::tempdir().unwrap();
-    let prefix = common::unique_prefix("tasksdir");
-    let path = dir.path().join("sentineld.toml");
-    std::fs::write(
-        &path,
-        format!(
-            "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\n[tasks]\ndir = \"no-such-tasks\"\ncalibration_dir = \"\"\n\
-             [log]\nfilter = \"sentineld=info\"\n"
-        ),
-    )
-    .unwrap();
-    let log_path = dir.path().join("sentineld.log");
+    let mut config = sentinel_launcher::DaemonConfig::new(common::unique_prefix("tasksdir"));
+    config.service.tick_ms = Some(20);
+    config.tasks.dir = Some("no-such-tasks".into());
+    config.tasks.calibration_dir = Some(PathBuf::new());
+    config.log.filter = Some("sentineld=info".into());
     // Started from another working directory: the path is the config file's folder's.
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sentineld"))
-        .arg("--config")
-        .arg(&path)
-        .current_dir(std::env::temp_dir())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log_path).unwrap())
+    let mut daemon = sentinel_launcher::Launch::new(config, dir.path())
+        .binary(env!("CARGO_BIN_EXE_sentineld"))
+        .configure(|command| {
+            command.current_dir(std::env::temp_dir());
+        })
         .spawn()
-        .unwrap();
+        .expect("sentineld starts");
     let deadline = Instant::now() + Duration::from_secs(20);
     let log = loop {
-        let log = std::fs::read_to_string(&log_path).unwrap_or_default();
-        if log.contains("sentineld ready") || child.try_wait().unwrap().is_some() || Instant::now() > deadline {
+        let log = daemon.log();
+        if log.contains("sentineld ready") || !daemon.running() || Instant::now() > deadline {
             break log;
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    // SAFETY: kill has no memory preconditions; the pid is our own child's, not yet reaped.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let status = child.wait().unwrap();
+    daemon.signal(libc::SIGTERM);
+    let status = daemon.child.wait().unwrap();
     assert!(log.contains("sentineld ready"), "{log}");
     let warning = log.lines().find(|l| l.contains("tasks.dir does not exist")).unwrap_or_else(|| panic!("{log}"));
     assert!(warning.contains("WARN"), "{warning}");

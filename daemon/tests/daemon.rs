@@ -77,7 +77,19 @@ fn calibration() -> String {
 
 #[test]
 fn full_episode_verdicts_equal_offline_rescore_of_the_recording() {
-    let daemon = DaemonProcess::start("full", "");
+    verdicts_equal_offline_rescore("full", "");
+}
+
+#[test]
+fn without_the_precompute_verdicts_equal_offline_rescore_too() {
+    // Every check then takes the full path (the default prepares in idle loop time).
+    verdicts_equal_offline_rescore("full-noprep", "[compute]\nprecompute = false\n");
+}
+
+/// One 12-query episode with a drift at query 6 through a daemon run with `extra` config: the
+/// verdicts equal the offline re-score of its recording (1e-9), alarms included.
+fn verdicts_equal_offline_rescore(tag: &str, extra: &str) {
+    let daemon = DaemonProcess::start(tag, extra);
     std::fs::write(daemon.calibrations().join("itest.toml"), calibration()).unwrap();
     // The daemon polls the folder every 0.2 s; begin only once it is calibrated.
     let monitor = connect(&daemon.prefix);
@@ -436,14 +448,7 @@ fn bad_input_gets_error_codes_and_the_daemon_keeps_serving() {
     let r = begin(h as u32, k as u32, b as u32, a as u32);
     assert_eq!(r.error, 0);
     let id = r.episode_id;
-    let header = |q: u64| CheckHeader {
-        episode_id: id,
-        query_index: q,
-        batch: b as u32,
-        horizon: h as u32,
-        action_dim: a as u32,
-        ..Default::default()
-    };
+    let header = |q: u64| check_header(id, q, b, h, a);
     let data = test_batch(7, 0, b, h, a, None);
     refused(&raw.check(header(0), &data[..data.len() - 1]), error_code::PAYLOAD_LENGTH);
     refused(

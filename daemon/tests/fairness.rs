@@ -35,11 +35,9 @@ struct Round {
     frames_recorded: usize,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+/// The nearest-rank percentile of a sorted sample, NaN for none (printed, never asserted on).
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() { f64::NAN } else { sentinel_core::quantile::nearest_rank(sorted, q) }
 }
 
 /// `n` saturating clients (threads, each its own node), then a late client checking at 10 Hz

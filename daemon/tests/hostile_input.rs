@@ -18,28 +18,8 @@ const H: usize = 6;
 const K: usize = 3;
 const A: usize = 2;
 
-fn begin_request(task: &str) -> ControlRequest {
-    let mut r = ControlRequest {
-        op: op::BEGIN,
-        horizon: H as u32,
-        exec_horizon: K as u32,
-        batch: B as u32,
-        action_dim: A as u32,
-        ..Default::default()
-    };
-    encode_text(&mut r.task, task);
-    r
-}
-
 fn header(episode_id: u64, q: u64) -> CheckHeader {
-    CheckHeader {
-        episode_id,
-        query_index: q,
-        batch: B as u32,
-        horizon: H as u32,
-        action_dim: A as u32,
-        ..Default::default()
-    }
+    check_header(episode_id, q, B, H, A)
 }
 
 fn message(text: &[u8]) -> String {
@@ -65,7 +45,7 @@ fn checks_and_end_from_another_node_are_refused_as_not_owner() {
     let daemon = DaemonProcess::start_serving("owner", "");
     let owner = RawClient::open(&daemon.prefix);
     let intruder = RawClient::open(&daemon.prefix);
-    let r = owner.control(begin_request("owned"));
+    let r = owner.control(begin_request("owned", H, K, B, A));
     assert_eq!(r.error, 0, "{}", message(&r.message));
     let id = r.episode_id;
     let data = test_batch(1, 0, B, H, A, None);
@@ -113,7 +93,7 @@ fn checks_and_end_from_another_node_are_refused_as_not_owner() {
 fn unknown_flag_bits_are_refused() {
     let daemon = DaemonProcess::start_serving("flags", "");
     let raw = RawClient::open(&daemon.prefix);
-    let r = raw.control(begin_request("flags"));
+    let r = raw.control(begin_request("flags", H, K, B, A));
     assert_eq!(r.error, 0);
     let id = r.episode_id;
     let data = test_batch(2, 0, B, H, A, None);
@@ -125,7 +105,7 @@ fn unknown_flag_bits_are_refused() {
         let r = raw.control(ControlRequest { op, flags, ..Default::default() });
         refused_control(&r, error_code::BAD_REQUEST, "flag bits");
     }
-    let r = raw.control(ControlRequest { flags: 8, ..begin_request("flags") });
+    let r = raw.control(ControlRequest { flags: 8, ..begin_request("flags", H, K, B, A) });
     refused_control(&r, error_code::BAD_REQUEST, "flag bits");
     // The episode is intact.
     let v = raw.check(header(id, 0), &data);
@@ -137,15 +117,15 @@ fn begin_numbers_must_be_finite_and_non_negative() {
     let daemon = DaemonProcess::start_serving("floats", "");
     let raw = RawClient::open(&daemon.prefix);
     for bad in [-1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -1e-9] {
-        let r = raw.control(ControlRequest { time_limit_s: bad, ..begin_request("floats") });
+        let r = raw.control(ControlRequest { time_limit_s: bad, ..begin_request("floats", H, K, B, A) });
         refused_control(&r, error_code::BAD_REQUEST, "time_limit_s");
-        let r = raw.control(ControlRequest { rate_hz: bad, ..begin_request("floats") });
+        let r = raw.control(ControlRequest { rate_hz: bad, ..begin_request("floats", H, K, B, A) });
         refused_control(&r, error_code::BAD_REQUEST, "rate_hz");
     }
     // 0 means "not given"; positive numbers are fine.
-    let r = raw.control(ControlRequest { time_limit_s: 0.0, rate_hz: 0.0, ..begin_request("floats") });
+    let r = raw.control(ControlRequest { time_limit_s: 0.0, rate_hz: 0.0, ..begin_request("floats", H, K, B, A) });
     assert_eq!(r.error, 0, "{}", message(&r.message));
-    let r = raw.control(ControlRequest { time_limit_s: 12.5, rate_hz: 20.0, ..begin_request("floats") });
+    let r = raw.control(ControlRequest { time_limit_s: 12.5, rate_hz: 20.0, ..begin_request("floats", H, K, B, A) });
     assert_eq!(r.error, 0, "{}", message(&r.message));
     // The Rust client refuses them before sending.
     let monitor = Monitor::connect(ConnectOptions {
@@ -166,7 +146,7 @@ fn scalar_names_are_validated_like_task_names() {
     let daemon = DaemonProcess::start_serving("scalars", "");
     let raw = RawClient::open(&daemon.prefix);
     let with_scalars = |names: &str, count: u32| {
-        let mut r = ControlRequest { scalar_count: count, ..begin_request("scalars") };
+        let mut r = ControlRequest { scalar_count: count, ..begin_request("scalars", H, K, B, A) };
         encode_text(&mut r.scalar_names, names);
         raw.control(r)
     };

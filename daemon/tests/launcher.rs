@@ -43,7 +43,7 @@ fn every_typed_key_of_the_launcher_is_a_sentineld_key() {
 fn keys_left_unset_keep_the_daemon_default() {
     let text = DaemonConfig::new("sentinel-test/launcher-defaults").to_toml().unwrap();
     let parsed = sentineld::config::DaemonConfig::parse(&text, "launcher").unwrap();
-    let builtin = sentineld::config::DaemonConfig::builtin();
+    let builtin = sentineld::config::DaemonConfig::default();
     assert_eq!(parsed.limits, builtin.limits);
     assert_eq!(parsed.tasks, builtin.tasks);
     assert_eq!(parsed.service.tick_ms, builtin.service.tick_ms);

@@ -203,13 +203,14 @@ fn scenario_in_private_namespace() {
     // 2. The daemon starts anyway (a fresh prefix) and serves.
     let prefix = unique_prefix("local-dos");
     let config = work.join("sentineld.toml");
-    fs::write(
-        &config,
-        format!(
-            "[service]\nprefix = \"{prefix}\"\ntick_ms = 20\nliveness_ms = 100\nruntime_dir = \"{RUNTIME}\"\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[log]\nfilter = \"sentineld=debug\"\n"
-        ),
-    )
-    .unwrap();
+    let mut text = sentinel_launcher::DaemonConfig::new(prefix.clone());
+    text.service.tick_ms = Some(20);
+    text.service.liveness_ms = Some(100);
+    text.service.runtime_dir = Some(RUNTIME.into());
+    text.tasks.dir = Some(PathBuf::new());
+    text.tasks.calibration_dir = Some(PathBuf::new());
+    text.log.filter = Some("sentineld=debug".into());
+    fs::write(&config, text.to_toml().unwrap()).unwrap();
     fs::set_permissions(&config, fs::Permissions::from_mode(0o644)).unwrap();
     let mut daemon = start_daemon(&config, &log);
     expect_client_ok(&prefix, "after nobody planted files");

@@ -15,8 +15,8 @@ use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
 use common::{
-    DaemonProcess, RawClient, begin_request, check_until, openai_vlm_toml, test_batch, unique_prefix, vlm_episode_spec,
-    wait_until,
+    DaemonProcess, RawClient, begin_request, check_header, check_until, openai_vlm_toml, test_batch, unique_prefix,
+    vlm_episode_spec, wait_until,
 };
 use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
 use sentinel_core::calibration::CalibrationFile;
@@ -131,16 +131,9 @@ fn listening_ports(pid: i32) -> Vec<u16> {
     ports
 }
 
-fn check_header(episode_id: u64, query_index: u64) -> CheckHeader {
+fn shaped_header(episode_id: u64, query_index: u64) -> CheckHeader {
     let (b, h, _, a) = SHAPE;
-    CheckHeader {
-        episode_id,
-        query_index,
-        batch: b as u32,
-        horizon: h as u32,
-        action_dim: a as u32,
-        ..Default::default()
-    }
+    check_header(episode_id, query_index, b, h, a)
 }
 
 #[test]
@@ -190,12 +183,12 @@ fn a_scrape_counts_what_the_clients_did() {
     let begun = raw.control(begin_request("plain", h, k, b, a));
     assert_eq!(begun.error, 0);
     for q in 0..2 {
-        let v = raw.check(check_header(begun.episode_id, q), &test_batch(5, q as usize, b, h, a, None));
+        let v = raw.check(shaped_header(begun.episode_id, q), &test_batch(5, q as usize, b, h, a, None));
         assert_eq!(v.error, 0);
     }
-    let v = raw.check(check_header(begun.episode_id, 7), &test_batch(5, 7, b, h, a, None));
+    let v = raw.check(shaped_header(begun.episode_id, 7), &test_batch(5, 7, b, h, a, None));
     assert_eq!(v.error, error_code::OUT_OF_ORDER);
-    let v = raw.check(check_header(0x1234_5678_9abc, 0), &test_batch(5, 0, b, h, a, None));
+    let v = raw.check(shaped_header(0x1234_5678_9abc, 0), &test_batch(5, 0, b, h, a, None));
     assert_eq!(v.error, error_code::UNKNOWN_EPISODE);
     assert_eq!(raw.control(ControlRequest { op: op::BYE, ..Default::default() }).error, 0);
 

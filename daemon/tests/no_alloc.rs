@@ -12,8 +12,6 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
-use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, ServiceNames, Verdict};
 use sentineld::config::DaemonConfig;
 use sentineld::server::{Daemon, SignalFlags};
 
@@ -84,28 +82,9 @@ fn serve_counted_checks(tag: &str, config: &str, queries: u64, pace: Duration) -
     let config = DaemonConfig::parse(&format!("[service]\nprefix = \"{prefix}\"\n{config}"), "test").unwrap();
     let (mut daemon, _wake) = Daemon::start(config, SignalFlags::default()).unwrap();
 
-    type Ipc = ipc_threadsafe::Service;
-    let names = ServiceNames::new(&prefix).unwrap();
-    let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>().unwrap();
-    let name = |n: String| ServiceName::new(&n).unwrap();
-    let control = node
-        .service_builder(&name(names.control()))
-        .request_response::<ControlRequest, ControlResponse>()
-        .open()
-        .unwrap()
-        .client_builder()
-        .create()
-        .unwrap();
-    let check = node
-        .service_builder(&name(names.check()))
-        .request_response::<[f32], Verdict>()
-        .request_user_header::<CheckHeader>()
-        .open()
-        .unwrap()
-        .client_builder()
-        .initial_max_slice_len(64 * 16 * 2)
-        .create()
-        .unwrap();
+    // The raw client's ports, used without its blocking helpers: this thread drives the daemon.
+    let raw = common::RawClient::open(&prefix);
+    let (node, control, check) = (&raw.node, &raw.control, &raw.check);
     let wait = |f: &dyn Fn() -> bool| {
         let deadline = Instant::now() + Duration::from_secs(5);
         while !f() {
@@ -129,14 +108,7 @@ fn serve_counted_checks(tag: &str, config: &str, queries: u64, pace: Duration) -
     let mut foreign = Vec::new();
     for q in 0..queries {
         let mut request = check.loan_slice(b * h * a).unwrap();
-        *request.user_header_mut() = CheckHeader {
-            episode_id,
-            query_index: q,
-            batch: b as u32,
-            horizon: h as u32,
-            action_dim: a as u32,
-            ..Default::default()
-        };
+        *request.user_header_mut() = common::check_header(episode_id, q, b, h, a);
         for (i, v) in request.payload_mut().iter_mut().enumerate() {
             *v = ((i as f32) * 0.37 + q as f32 * 0.05).sin();
         }

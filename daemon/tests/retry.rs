@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use sentinel_client::{ClientError, ConnectOptions, EpisodeSpec, Monitor};
-use sentinel_core::wire::{CheckHeader, ControlRequest, Verdict, decode_text, detector, encode_text, error_code, op};
+use sentinel_core::wire::{CheckHeader, Verdict, decode_text, detector, error_code};
 
 const B: usize = 8;
 const H: usize = 6;
@@ -16,27 +16,11 @@ const K: usize = 3;
 const A: usize = 2;
 
 fn header(episode_id: u64, q: u64) -> CheckHeader {
-    CheckHeader {
-        episode_id,
-        query_index: q,
-        batch: B as u32,
-        horizon: H as u32,
-        action_dim: A as u32,
-        ..Default::default()
-    }
+    check_header(episode_id, q, B, H, A)
 }
 
 fn begin(raw: &RawClient, task: &str) -> u64 {
-    let mut r = ControlRequest {
-        op: op::BEGIN,
-        horizon: H as u32,
-        exec_horizon: K as u32,
-        batch: B as u32,
-        action_dim: A as u32,
-        ..Default::default()
-    };
-    encode_text(&mut r.task, task);
-    let r = raw.control(r);
+    let r = raw.control(begin_request(task, H, K, B, A));
     assert_eq!(r.error, 0, "{}", decode_text(&r.message).unwrap());
     r.episode_id
 }

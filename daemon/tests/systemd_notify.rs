@@ -5,7 +5,6 @@
 mod common;
 
 use std::os::unix::net::UnixDatagram;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -17,22 +16,11 @@ fn ready_watchdog_and_stopping_reach_systemd() {
     let socket_path = dir.path().join("notify");
     let socket = UnixDatagram::bind(&socket_path).unwrap();
     socket.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    let prefix = unique_prefix("sd-notify");
-    let config = dir.path().join("sentineld.toml");
-    std::fs::write(
-        &config,
-        format!("[service]\nprefix = \"{prefix}\"\ntick_ms = 20\n[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n"),
-    )
-    .unwrap();
-    let mut daemon = Command::new(env!("CARGO_BIN_EXE_sentineld"))
-        .arg("--config")
-        .arg(&config)
-        .env("NOTIFY_SOCKET", &socket_path)
-        .env("WATCHDOG_USEC", "200000")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let notify = socket_path.clone();
+    let mut daemon = DaemonProcess::start_with("sd-notify", "", move |command| {
+        command.env("NOTIFY_SOCKET", &notify).env("WATCHDOG_USEC", "200000");
+    });
+    let prefix = daemon.prefix.clone();
     let mut buf = [0u8; 512];
     let mut next = || {
         let len = socket.recv(&mut buf).expect("a notification within 10 s");
@@ -55,8 +43,7 @@ fn ready_watchdog_and_stopping_reach_systemd() {
         pings += 1;
     }
     println!("3 watchdog pings in {:?} (WATCHDOG_USEC 200 ms: one per 100 ms expected)", start.elapsed());
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(daemon.id() as i32, libc::SIGTERM) };
+    daemon.signal(libc::SIGTERM);
     let stopping = loop {
         let message = next();
         if message != "WATCHDOG=1" {
@@ -64,5 +51,5 @@ fn ready_watchdog_and_stopping_reach_systemd() {
         }
     };
     assert!(stopping.starts_with("STOPPING=1\n"), "{stopping}");
-    assert!(daemon.wait().unwrap().success());
+    assert!(daemon.child.wait().unwrap().success(), "{}", daemon.log());
 }

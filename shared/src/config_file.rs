@@ -1,6 +1,13 @@
 //! Why a TOML file the project reads was refused: `sentineld.toml`, a VLM config, a task file
 //! or a calibration file. One error type and one message style for all of them: the file (or
 //! what the text is), then the key at fault.
+//!
+//! The project's config style: a file is serde data (`deny_unknown_fields`); a section whose
+//! every key has a default is `#[serde(default)]` with its defaults in `impl Default` (a shipped
+//! TOML file that writes them out, `config/sentineld.toml`, is proven equal to them by a test),
+//! and only a section with required keys gives its optional keys `default = "fn"`; the data is
+//! checked once, at load, and every refusal is a [`ConfigFileError`] whose message names the
+//! file and the key.
 
 use std::fmt::Display;
 use std::io;

@@ -4,6 +4,7 @@
 //!   matrices, MMD and KDE-based KL), built for the per-query hot path.
 //! - [`baselines`]: the non-distributional baselines of the paper (temporal min, output variance).
 //! - [`episode`]: the recorded-episode format (`sentinel.episode.v1`), readable with numpy alone.
+//! - [`episode_search`]: finding recorded episodes under the folders a tool is given.
 //! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
 //! - [`calibration`]: conformal and reference thresholds from successful rollouts.
 //! - [`metrics`]: episode-level detection metrics.
@@ -17,6 +18,7 @@ pub mod baselines;
 pub mod calibration;
 pub mod config_file;
 pub mod episode;
+pub mod episode_search;
 pub mod metrics;
 pub mod quantile;
 pub mod score;

@@ -56,37 +56,33 @@ pub struct TaskConfig {
     pub stac: TaskStac,
 }
 
-/// The STAC part of a task: kernel rules, mask and which detectors raise the alarm.
+/// The STAC part of a task: kernel rules, mask and which detectors raise the alarm. Every key
+/// has a default ([`TaskStac::default`]), as in every config file of the project: serde
+/// data whose defaults live in `impl Default`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TaskStac {
     /// MMD kernel scale rule.
-    #[serde(default = "default_gamma")]
     pub mmd_gamma: GammaRule,
     /// KDE bandwidth rule.
-    #[serde(default = "default_bandwidth")]
     pub kde_bandwidth: BandwidthRule,
     /// Kept action dims (`None`: all).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub mask: Option<Vec<usize>>,
     /// Detector names whose alarm is the task's alarm.
-    #[serde(default = "default_alarm")]
     pub alarm: Vec<String>,
 }
 
-fn default_gamma() -> GammaRule {
-    StacSettings::default().mmd_gamma
-}
-fn default_bandwidth() -> BandwidthRule {
-    StacSettings::default().kde_bandwidth
-}
-fn default_alarm() -> Vec<String> {
-    vec![Detector::StacMmd.to_string()]
-}
-
 impl Default for TaskStac {
+    /// The STAC defaults' rules, every dim kept, the MMD detector's alarm.
     fn default() -> Self {
-        Self { mmd_gamma: default_gamma(), kde_bandwidth: default_bandwidth(), mask: None, alarm: default_alarm() }
+        let stac = StacSettings::default();
+        Self {
+            mmd_gamma: stac.mmd_gamma,
+            kde_bandwidth: stac.kde_bandwidth,
+            mask: None,
+            alarm: vec![Detector::StacMmd.to_string()],
+        }
     }
 }
 

@@ -17,6 +17,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use sentinel_core::calibration::CalibrationFile;
 use sentinel_core::episode::Episode;
+use sentinel_core::episode_search::find_episodes;
 use sentinel_core::score::{Detector, EpisodeScorer, ScoreOptions};
 use sentinel_core::table::Table;
 use sentinel_core::vlm::VlmRecord;
@@ -83,12 +84,10 @@ pub fn first_samples(ep: &Episode, b: usize) -> Episode {
 /// Loads every labelled episode of `dir/episodes/<group>/`, in name order.
 fn load_group(dir: &Path, group: &str) -> Result<Vec<Recorded>> {
     let folder = dir.join("episodes").join(group);
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(&folder)
-        .with_context(|| format!("reading {} (a `sentinel demo --out` folder?)", folder.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
-        .collect();
-    paths.sort();
+    let (paths, none) = find_episodes(std::slice::from_ref(&folder));
+    if let Some(none) = none.first() {
+        bail!("{}: {} (a `sentinel demo --out` folder?)", none.path.display(), none.problem);
+    }
     let mut out = Vec::with_capacity(paths.len());
     for path in paths {
         let mut episode = Episode::load(&path).with_context(|| format!("loading {}", path.display()))?;

@@ -173,6 +173,9 @@ pub struct Service {
     /// Liveness watcher period, ms.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub liveness_ms: Option<u64>,
+    /// Folder of the iceoryx2 files and the daemon's lock (absolute).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub runtime_dir: Option<PathBuf>,
 }
 
 /// `[tasks]` of [`DaemonConfig`]; an empty path means none (as in `sentineld.toml`).

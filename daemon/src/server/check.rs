@@ -157,6 +157,12 @@ impl Daemon {
             if let Some(c) = client {
                 c.held = c.held + now as usize - was as usize;
             }
+            // What the next query needs from this batch alone is precomputed when the loop
+            // has nothing else to serve (`Daemon::prepare_one`).
+            if self.config.compute.precompute && !episode.prepare_queued {
+                episode.prepare_queued = true;
+                self.awaiting_prepare.push_back(header.episode_id);
+            }
         } else {
             drop(active);
         }
@@ -166,11 +172,6 @@ impl Daemon {
             total_us = start.elapsed().as_secs_f64() * 1e6,
             "check served"
         );
-        // The verdict is out and the client woken: the idle time before its next query
-        // precomputes what that query needs from this batch alone.
-        if fresh && let Some(episode) = self.episodes.get_mut(&header.episode_id) {
-            episode.prepare_next();
-        }
     }
 
     /// Receives every waiting frame: each goes to its episode's recording and VLM monitor, or

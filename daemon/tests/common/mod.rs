@@ -168,6 +168,19 @@ pub fn begin_request(task: &str, h: usize, k: usize, b: usize, a: usize) -> Cont
     begin
 }
 
+/// The header of check `query_index` of episode `episode_id`, a batch of shape `(B, h, |A|)`;
+/// no flags.
+pub fn check_header(episode_id: u64, query_index: u64, b: usize, h: usize, a: usize) -> CheckHeader {
+    CheckHeader {
+        episode_id,
+        query_index,
+        batch: b as u32,
+        horizon: h as u32,
+        action_dim: a as u32,
+        ..Default::default()
+    }
+}
+
 /// A `vlm.toml` asking the OpenAI-compatible server at `base_url` (a test's mock server) for
 /// `model`: `provider` adds keys to `[provider]`; `retry` and `task` are the bodies of `[retry]`
 /// and `[task]`.
@@ -301,9 +314,13 @@ pub type RawPendingCheck = iceoryx2::pending_response::PendingResponse<Ipc, [f32
 /// A client speaking the wire protocol with iceoryx2 alone (no sentinel-client), polling for
 /// answers: what a third-party client does with the official bindings.
 pub struct RawClient {
+    /// Its node.
     pub node: Node<Ipc>,
-    control: Client<Ipc, ControlRequest, (), ControlResponse, ()>,
-    check: Client<Ipc, [f32], CheckHeader, Verdict, ()>,
+    /// The control port (for tests that drive an in-process daemon and cannot block on
+    /// [`RawClient::control`]).
+    pub control: Client<Ipc, ControlRequest, (), ControlResponse, ()>,
+    /// The check port.
+    pub check: Client<Ipc, [f32], CheckHeader, Verdict, ()>,
     wake: Notifier<Ipc>,
 }
 

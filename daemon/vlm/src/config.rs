@@ -1,4 +1,10 @@
-//! The VLM monitor's configuration: serde + TOML data, validated once with messages that name the bad key.
+//! The VLM monitor's configuration: serde + TOML data, validated once with messages that name the
+//! file and the bad key ([`ConfigFileError`]).
+//!
+//! Defaults are written the project's one way: a section whose every key has a default
+//! (`[retry]`, `[limits]`, `[task]`, `[tasks.NAME]`) is `#[serde(default)]` with an
+//! `impl Default` holding the values, so it may be left out whole or in part; `[provider]`, which
+//! has required keys (`kind`, `model`), gives each optional key its own `default = "fn"`.
 //!
 //! ```toml
 //! [provider]
@@ -23,11 +29,16 @@ use sentinel_core::config_file::ConfigFileError;
 use sentinel_core::vlm::PromptVariant;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ConfigError, VlmError};
+use crate::error::VlmError;
 use crate::secret::ApiKey;
 
+/// What the errors of [`VlmConfig::validate`] name as their source: a configuration built or
+/// changed in code, read from no file.
+pub const IN_MEMORY: &str = "in-memory value";
+
 /// The VLM config file (`vlm.toml`, named by `sentineld.toml`'s `vlm.config`): where to send
-/// queries, how hard to try, how much to spend, and per task what to ask and when.
+/// queries, how hard to try, how much to spend, and per task what to ask and when. Only
+/// `[provider]` is required; a section left out takes its `impl Default`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VlmConfig {
@@ -114,7 +125,8 @@ pub enum GeminiKeyIn {
     Query,
 }
 
-/// The model and the API that serves it.
+/// The model and the API that serves it. `kind` and `model` are required; every other key has a
+/// default (its `default = "fn"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ProviderConfig {
@@ -220,7 +232,7 @@ impl ProviderConfig {
 
 /// Timeouts and retries of one request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RetryConfig {
     /// The longest one attempt may take, connect to last byte, in seconds.
     pub timeout_s: f64,
@@ -255,7 +267,7 @@ impl RetryConfig {
 
 /// Limits shared by all episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Limits {
     /// Requests in flight at once, over all episodes.
     pub max_concurrent: usize,
@@ -296,7 +308,7 @@ pub enum UnparsablePolicy {
 /// `[tasks.NAME]` of the VLM config file (`vlm.toml`): what one task asks, when, and how much it
 /// may spend.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TaskVlmConfig {
     /// When to ask.
     pub schedule: Schedule,
@@ -333,7 +345,7 @@ impl Default for TaskVlmConfig {
 }
 
 impl VlmConfig {
-    /// Parses and validates a TOML document.
+    /// Parses and validates a TOML document; errors name it `inline text`.
     pub fn from_toml_str(text: &str) -> Result<VlmConfig, VlmError> {
         VlmConfig::parse(text, "inline text")
     }
@@ -344,10 +356,10 @@ impl VlmConfig {
         VlmConfig::parse(&text, &path.display().to_string())
     }
 
-    /// Parses and validates `text`; `source_name` names it in parse errors.
+    /// Parses and validates `text`; `source_name` names it in the errors.
     fn parse(text: &str, source_name: &str) -> Result<VlmConfig, VlmError> {
         let config: VlmConfig = toml::from_str(text).map_err(|e| ConfigFileError::toml(source_name, e))?;
-        config.validate()?;
+        config.validate_as(source_name)?;
         Ok(config)
     }
 
@@ -383,138 +395,152 @@ impl VlmConfig {
         task
     }
 
-    /// Checks every value; the error names the key.
-    pub fn validate(&self) -> Result<(), ConfigError> {
+    /// Checks every value of a configuration built or changed in code (a loaded one was checked
+    /// as it was read); the error ([`ConfigFileError::Invalid`]) names the key, and
+    /// [`IN_MEMORY`] as its source.
+    pub fn validate(&self) -> Result<(), ConfigFileError> {
+        self.validate_as(IN_MEMORY)
+    }
+
+    /// Checks every value; the error names `source_name` (the file) and the key.
+    fn validate_as(&self, source_name: &str) -> Result<(), ConfigFileError> {
+        let invalid = |key: &str, problem: String| Err(ConfigFileError::invalid(source_name, key, problem));
         let p = &self.provider;
         if p.model.trim().is_empty() {
-            return Err(ConfigError::new("provider.model", "must name the model"));
+            return invalid("provider.model", "must name the model".into());
         }
         match &p.base_url {
             Some(url) if !(url.starts_with("http://") || url.starts_with("https://")) => {
-                return Err(ConfigError::new(
-                    "provider.base_url",
-                    format!("`{url}` must start with http:// or https://"),
-                ));
+                return invalid("provider.base_url", format!("`{url}` must start with http:// or https://"));
             }
             None if p.kind == ProviderKind::OpenaiCompatible => {
-                return Err(ConfigError::new(
+                return invalid(
                     "provider.base_url",
-                    "is required for kind = \"openai_compatible\" (e.g. \"http://localhost:8000/v1\")",
-                ));
+                    "is required for kind = \"openai_compatible\" (e.g. \"http://localhost:8000/v1\")".into(),
+                );
             }
             _ => {}
         }
         match &p.api_key_env {
             None if p.kind != ProviderKind::OpenaiCompatible => {
-                return Err(ConfigError::new(
+                return invalid(
                     "provider.api_key_env",
-                    "must name the environment variable holding the key (e.g. \"OPENAI_API_KEY\")",
-                ));
+                    "must name the environment variable holding the key (e.g. \"OPENAI_API_KEY\")".into(),
+                );
             }
             Some(var) if var.is_empty() || var.contains('=') || var.contains('\0') => {
-                return Err(ConfigError::new("provider.api_key_env", "must be an environment variable name"));
+                return invalid("provider.api_key_env", "must be an environment variable name".into());
             }
             _ => {}
         }
         if p.detail.is_some() && !matches!(p.kind, ProviderKind::Openai | ProviderKind::OpenaiCompatible) {
-            return Err(ConfigError::new("provider.detail", "applies to the Chat Completions API only"));
+            return invalid("provider.detail", "applies to the Chat Completions API only".into());
         }
         if let Some(t) = p.temperature
             && !(t.is_finite() && (0.0..=2.0).contains(&t))
         {
-            return Err(ConfigError::new("provider.temperature", "must be in [0, 2] (or \"unset\": none sent)"));
+            return invalid("provider.temperature", "must be in [0, 2] (or \"unset\": none sent)".into());
         }
         if p.max_tokens == 0 {
-            return Err(ConfigError::new("provider.max_tokens", "must be at least 1"));
+            return invalid("provider.max_tokens", "must be at least 1".into());
         }
         if p.anthropic_version.trim().is_empty() {
-            return Err(ConfigError::new("provider.anthropic_version", "must not be empty"));
+            return invalid("provider.anthropic_version", "must not be empty".into());
         }
         let r = &self.retry;
-        positive_seconds("retry.timeout_s", r.timeout_s)?;
-        non_negative_seconds("retry.backoff_initial_s", r.backoff_initial_s)?;
-        non_negative_seconds("retry.backoff_max_s", r.backoff_max_s)?;
-        non_negative_seconds("retry.retry_after_max_s", r.retry_after_max_s)?;
+        positive_seconds(source_name, "retry.timeout_s", r.timeout_s)?;
+        non_negative_seconds(source_name, "retry.backoff_initial_s", r.backoff_initial_s)?;
+        non_negative_seconds(source_name, "retry.backoff_max_s", r.backoff_max_s)?;
+        non_negative_seconds(source_name, "retry.retry_after_max_s", r.retry_after_max_s)?;
         if r.retries > 20 {
-            return Err(ConfigError::new("retry.retries", "must be at most 20"));
+            return invalid("retry.retries", "must be at most 20".into());
         }
         let l = &self.limits;
         if l.max_concurrent == 0 {
-            return Err(ConfigError::new("limits.max_concurrent", "must be at least 1"));
+            return invalid("limits.max_concurrent", "must be at least 1".into());
         }
         if l.requests_per_minute == 0 {
-            return Err(ConfigError::new("limits.requests_per_minute", "must be at least 1"));
+            return invalid("limits.requests_per_minute", "must be at least 1".into());
         }
         if l.worker_threads == 0 || l.worker_threads > 64 {
-            return Err(ConfigError::new("limits.worker_threads", "must be in 1..=64"));
+            return invalid("limits.worker_threads", "must be in 1..=64".into());
         }
-        self.task.validate("task")?;
+        self.task.validate_as(source_name, "task")?;
         for (name, task) in &self.tasks {
-            task.validate(&format!("tasks.{name}"))?;
+            task.validate_as(source_name, &format!("tasks.{name}"))?;
         }
         Ok(())
     }
 }
 
 impl TaskVlmConfig {
-    /// Checks every value; `prefix` is the table's key (`task`, `tasks.pusht`).
-    pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
-        let key = |k: &str| format!("{prefix}.{k}");
+    /// Checks every value of task settings built or changed in code; `prefix` is the table's
+    /// key (`task`, `tasks.pusht`), the error's source [`IN_MEMORY`].
+    pub fn validate(&self, prefix: &str) -> Result<(), ConfigFileError> {
+        self.validate_as(IN_MEMORY, prefix)
+    }
+
+    /// Checks every value; the error names `source_name` and the key under `prefix`.
+    fn validate_as(&self, source_name: &str, prefix: &str) -> Result<(), ConfigFileError> {
+        let invalid =
+            |k: &str, problem: String| Err(ConfigFileError::invalid(source_name, format!("{prefix}.{k}"), problem));
         match &self.schedule {
             Schedule::Fractions(fractions) => {
                 if fractions.is_empty() {
-                    return Err(ConfigError::new(key("schedule.fractions"), "must list at least one fraction"));
+                    return invalid("schedule.fractions", "must list at least one fraction".into());
                 }
                 if fractions.iter().any(|f| !(f.is_finite() && *f > 0.0 && *f <= 1.0)) {
-                    return Err(ConfigError::new(key("schedule.fractions"), "each fraction must be in (0, 1]"));
+                    return invalid("schedule.fractions", "each fraction must be in (0, 1]".into());
                 }
                 if fractions.windows(2).any(|w| w[0] >= w[1]) {
-                    return Err(ConfigError::new(key("schedule.fractions"), "must be strictly increasing"));
+                    return invalid("schedule.fractions", "must be strictly increasing".into());
                 }
             }
-            Schedule::EverySeconds(seconds) => positive_seconds(&key("schedule.every_seconds"), *seconds)?,
+            Schedule::EverySeconds(seconds) => {
+                positive_seconds(source_name, &format!("{prefix}.schedule.every_seconds"), *seconds)?
+            }
             Schedule::EveryQuery => {}
         }
         if self.variants.is_empty() {
-            return Err(ConfigError::new(key("variants"), "must list at least one prompt variant"));
+            return invalid("variants", "must list at least one prompt variant".into());
         }
         for (i, v) in self.variants.iter().enumerate() {
             if self.variants[..i].contains(v) {
-                return Err(ConfigError::new(key("variants"), format!("lists `{v}` twice")));
+                return invalid("variants", format!("lists `{v}` twice"));
             }
         }
         if self.nu == 0 {
-            return Err(ConfigError::new(key("nu"), "must be at least 1"));
+            return invalid("nu", "must be at least 1".into());
         }
         if self.max_frames == 1 {
-            return Err(ConfigError::new(key("max_frames"), "must be 0 (no limit) or at least 2 (first and newest)"));
+            return invalid("max_frames", "must be 0 (no limit) or at least 2 (first and newest)".into());
         }
         if !(1..=100).contains(&self.jpeg_quality) {
-            return Err(ConfigError::new(key("jpeg_quality"), "must be in 1..=100"));
+            return invalid("jpeg_quality", "must be in 1..=100".into());
         }
         if (self.calls_per_episode as usize) < self.variants.len() {
-            return Err(ConfigError::new(
-                key("calls_per_episode"),
+            return invalid(
+                "calls_per_episode",
                 format!("must allow at least one query of {} prompt variants", self.variants.len()),
-            ));
+            );
         }
         Ok(())
     }
 }
 
-fn positive_seconds(key: &str, value: f64) -> Result<(), ConfigError> {
+fn positive_seconds(source_name: &str, key: &str, value: f64) -> Result<(), ConfigFileError> {
     if value.is_finite() && value > 0.0 && value < 1e7 {
         Ok(())
     } else {
-        Err(ConfigError::new(key, "must be a positive number of seconds"))
+        Err(ConfigFileError::invalid(source_name, key, "must be a positive number of seconds"))
     }
 }
 
-fn non_negative_seconds(key: &str, value: f64) -> Result<(), ConfigError> {
+fn non_negative_seconds(source_name: &str, key: &str, value: f64) -> Result<(), ConfigFileError> {
     if value.is_finite() && (0.0..1e7).contains(&value) {
         Ok(())
     } else {
-        Err(ConfigError::new(key, "must be a non-negative number of seconds"))
+        Err(ConfigFileError::invalid(source_name, key, "must be a non-negative number of seconds"))
     }
 }
 
@@ -533,6 +559,15 @@ mod tests {
         assert_eq!(c.task.schedule, Schedule::Fractions(vec![0.5, 1.0]));
         assert_eq!(c.task.variants, vec![PromptVariant::VideoQa]);
         assert_eq!(c.task.unparsable, UnparsablePolicy::Failure);
+        // Sections left out are their `impl Default`; so are the unset keys of a section.
+        assert_eq!((c.retry, c.limits, c.task), (RetryConfig::default(), Limits::default(), TaskVlmConfig::default()));
+        let c = VlmConfig::from_toml_str(&format!("{MINIMAL}[retry]\nretries = 5\n[tasks.pusht]\nnu = 3\n")).unwrap();
+        assert_eq!(c.retry, RetryConfig { retries: 5, ..RetryConfig::default() });
+        assert_eq!(c.tasks["pusht"], TaskVlmConfig { nu: 3, ..TaskVlmConfig::default() });
+        let p = &c.provider;
+        assert_eq!((p.base_url.as_deref(), p.detail), (None, None));
+        assert_eq!((p.max_tokens_field, p.anthropic_version.as_str()), (MaxTokensField::MaxTokens, "2023-06-01"));
+        assert_eq!(p.gemini_key_in, GeminiKeyIn::Header);
     }
 
     #[test]
@@ -571,6 +606,36 @@ mod tests {
             error_of(&format!("{MINIMAL}[task]\nvariants = [\"video_qa\"]\ncalls_per_episode = 0\n"))
                 .contains("task.calls_per_episode")
         );
+    }
+
+    #[test]
+    fn a_bad_value_is_one_config_file_error_naming_the_file_and_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("vlm.toml");
+        std::fs::write(&path, format!("{MINIMAL}[tasks.pusht]\njpeg_quality = 0\n")).unwrap();
+        let e = VlmConfig::load(&path).unwrap_err();
+        let VlmError::File(ConfigFileError::Invalid { source_name, key, problem }) = &e else { panic!("{e:?}") };
+        assert_eq!((source_name.as_str(), key.as_str()), (path.to_str().unwrap(), "tasks.pusht.jpeg_quality"));
+        assert_eq!(problem, "must be in 1..=100");
+        assert_eq!(
+            e.to_string(),
+            format!("VLM config: {}: key `tasks.pusht.jpeg_quality`: must be in 1..=100", path.display())
+        );
+        assert!(std::error::Error::source(&e).is_none(), "the cause is in the message only, not printed twice");
+        // Text parsed without a file is named `inline text`; a value changed in code, `in-memory value`.
+        let e = error_of(&format!("{MINIMAL}[retry]\nretries = 21\n"));
+        assert_eq!(e, "VLM config: inline text: key `retry.retries`: must be at most 20");
+        let mut c = VlmConfig::from_toml_str(MINIMAL).unwrap();
+        c.limits.worker_threads = 0;
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.to_string(), "in-memory value: key `limits.worker_threads`: must be in 1..=64");
+        // Unknown keys and unreadable files are the same error type.
+        std::fs::write(&path, format!("{MINIMAL}[retry]\nretrys = 1\n")).unwrap();
+        let e = VlmConfig::load(&path).unwrap_err();
+        assert!(matches!(&e, VlmError::File(ConfigFileError::Toml { .. })), "{e:?}");
+        assert!(e.to_string().contains("retrys") && e.to_string().contains(path.to_str().unwrap()), "{e}");
+        let e = VlmConfig::load(&dir.path().join("absent.toml")).unwrap_err();
+        assert!(matches!(&e, VlmError::File(ConfigFileError::Io { .. })), "{e:?}");
     }
 
     #[test]

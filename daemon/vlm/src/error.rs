@@ -2,34 +2,19 @@
 
 use std::time::Duration;
 
+use sentinel_core::config_file::ConfigFileError;
 use thiserror::Error;
-
-/// A configuration value that is out of range; `key` is its dotted TOML path.
-#[derive(Debug, Clone, PartialEq, Eq, Error)]
-#[error("VLM config: `{key}` {message}")]
-pub struct ConfigError {
-    /// The dotted key, e.g. `tasks.pusht.schedule.fractions`.
-    pub key: String,
-    /// What is wrong with it.
-    pub message: String,
-}
-
-impl ConfigError {
-    pub(crate) fn new(key: impl Into<String>, message: impl Into<String>) -> ConfigError {
-        ConfigError { key: key.into(), message: message.into() }
-    }
-}
 
 /// Errors of setting the monitor up or of starting an episode.
 #[derive(Debug, Error)]
 pub enum VlmError {
-    /// A bad configuration value.
-    #[error(transparent)]
-    Config(#[from] ConfigError),
-    /// The config file could not be read, or its TOML did not parse (unknown key, wrong type;
-    /// the message names the key).
+    /// The config file could not be read, its TOML did not parse (unknown key, wrong type) or a
+    /// value is out of range; the message names the file (`inline text` for
+    /// [`VlmConfig::from_toml_str`](crate::VlmConfig::from_toml_str)) and the key. The
+    /// [`ConfigFileError`] is part of the message, not a `source` (a report that prints the
+    /// chain would print it twice).
     #[error("VLM config: {0}")]
-    File(#[from] sentinel_core::config_file::ConfigFileError),
+    File(ConfigFileError),
     /// The environment variable named by `provider.api_key_env` is unset or empty.
     #[error("VLM config: environment variable `{env}` (provider.api_key_env) is unset or empty")]
     MissingApiKey {
@@ -61,6 +46,12 @@ pub enum VlmError {
     /// A frame was bad.
     #[error(transparent)]
     Frame(#[from] FrameError),
+}
+
+impl From<ConfigFileError> for VlmError {
+    fn from(error: ConfigFileError) -> Self {
+        VlmError::File(error)
+    }
 }
 
 /// A frame that cannot be used.

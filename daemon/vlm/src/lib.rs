@@ -57,7 +57,7 @@ pub mod status;
 pub mod transport;
 
 pub use config::{ProviderKind, Schedule, TaskVlmConfig, UnparsablePolicy, VlmConfig};
-pub use error::{ConfigError, FrameError, RequestError, VlmError};
+pub use error::{FrameError, RequestError, VlmError};
 pub use frames::{Frame, StampedFrame};
 pub use monitor::{VlmEpisodeMonitor, VlmMonitor};
 pub use offline::{ask_once, ask_once_with_key, references_from_recordings};

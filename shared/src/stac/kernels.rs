@@ -7,48 +7,75 @@ use multiversion::multiversion;
 /// Lanes summed side by side: wide enough for the compiler to keep one register per lane group.
 const LANES: usize = 16;
 
-/// `exp(x)` for `x <= 0`, about 1 ulp, branch-free so loops over it vectorise. Arguments
-/// below -87 give `exp(-87)` (1.6e-38) instead of less: callers keep every sum's largest term
-/// above `exp(-SAFE_EXPONENT)`, so such terms change no sum by more than a few 1e-10.
-/// `mul_add` becomes one FMA in the clones built for FMA-capable CPUs.
+/// `2^y` for `y <= 0`, about 1 ulp (relative error under 1.5e-7), branch-free so loops over
+/// it vectorise. The kernels take `exp(-s d)` as `2^(y)` with `y = (-s log2 e) d`: the scale is
+/// rounded to float32 once and the product once, as `exp(-s d)` rounds `s` and `-s d`, and the
+/// reduction `y = n + f` (`n` an integer, `|f| <= 1/2`) is exact, so no extended-precision
+/// `ln 2` is needed: a multiply, four adds, a degree-6 polynomial (six FMAs) and the exponent
+/// bits, against twelve multiplies and FMAs for the `exp(x)` of Cephes. Arguments below -125 give
+/// `2^-125` (2.4e-38) instead of less: callers keep every sum's largest term above
+/// `2^-SAFE_EXPONENT`, so such terms change no sum by more than a few 1e-12. `mul_add` becomes
+/// one FMA in the clones built for FMA-capable CPUs.
 #[inline(always)]
-pub(crate) fn exp_neg(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
+pub(crate) fn exp2_neg(y: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
-    let xc = x.max(-87.0);
-    let t = xc.mul_add(LOG2E, ROUND);
+    let yc = y.max(-125.0);
+    let t = yc + ROUND;
     let n = t - ROUND;
-    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, xc));
-    let p = 1.987_569_1e-4f32
-        .mul_add(r, 1.398_199_9e-3)
-        .mul_add(r, 8.333_452e-3)
-        .mul_add(r, 4.166_579_6e-2)
-        .mul_add(r, 1.666_666_5e-1)
-        .mul_add(r, 0.5);
-    let e = (p * r).mul_add(r, r) + 1.0;
-    // t's low mantissa bits hold the integer n in [-126, 0] (integer ops vectorise, a float
-    // to int cast would not); n + 127 keeps the exponent field normal.
-    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
-    let scale = f32::from_bits((ni.wrapping_add(127) as u32) << 23);
-    e * scale
+    // Exact: n is y rounded to an integer, so y - n lies on y's grid.
+    let f = yc - n;
+    // Near-minimax for 2^f on [-1/2, 1/2] (relative error 1e-7 in float32 Horner).
+    let p = 1.535_336_2e-4f32
+        .mul_add(f, 1.339_887_5e-3)
+        .mul_add(f, 9.618_437e-3)
+        .mul_add(f, 5.550_332_4e-2)
+        .mul_add(f, 2.402_264_8e-1)
+        .mul_add(f, std::f32::consts::LN_2)
+        .mul_add(f, 1.0);
+    // t's low mantissa bits hold the integer n in [-125, 0] (integer ops vectorise, a float
+    // to int cast would not); n + 127 is the biased exponent of 2^n, kept normal.
+    let biased = t.to_bits().wrapping_add(127u32.wrapping_sub(ROUND.to_bits()));
+    p * f32::from_bits(biased << 23)
 }
 
-/// Exponents below `-SAFE_EXPONENT` are where float32 sums of `exp` stop being trustworthy
-/// (see [`exp_neg`]); log-sum-exp then shifts by the row or column minimum.
-pub(crate) const SAFE_EXPONENT: f32 = 60.0;
+/// The base-2 exponent scale `-s log2 e` of the kernel `exp(-s d)`: the kernels sum `2^(c d)`.
+pub(crate) fn log2_scale(s: f64) -> f32 {
+    (-s * std::f64::consts::LOG2_E) as f32
+}
 
-/// Elementwise `cols[j] = min(cols[j], d[j])`.
+/// The natural-log scale a base-2 scale `c` stands for (`exp(-s d) = 2^(c d)` with `s` this).
+pub(crate) fn natural_scale(c: f32) -> f64 {
+    -(c as f64) * std::f64::consts::LN_2
+}
+
+/// Base-2 exponents below `-SAFE_EXPONENT` (`2^-86`, about `e^-60`) are where float32 sums of
+/// [`exp2_neg`] stop being trustworthy; log-sum-exp then shifts by the row or column minimum.
+pub(crate) const SAFE_EXPONENT: f32 = 86.0;
+
+/// The minimum of a row `d`, and elementwise `cols[j] = min(cols[j], d[j])`: a row's and the
+/// running column minima in one pass.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn min_into(cols: &mut [f32], d: &[f32]) {
-    for (c, &v) in cols.iter_mut().zip(d) {
+pub(crate) fn row_min_and_into(d: &[f32], cols: &mut [f32]) -> f32 {
+    let mut mins = [f32::INFINITY; LANES];
+    let mut dc = d.chunks_exact(LANES);
+    let mut cc = cols[..d.len()].chunks_exact_mut(LANES);
+    for (dch, cch) in (&mut dc).zip(&mut cc) {
+        for l in 0..LANES {
+            mins[l] = mins[l].min(dch[l]);
+            cch[l] = cch[l].min(dch[l]);
+        }
+    }
+    let mut m = mins.iter().copied().fold(f32::INFINITY, f32::min);
+    for (c, &v) in cc.into_remainder().iter_mut().zip(dc.remainder()) {
+        m = m.min(v);
         *c = c.min(v);
     }
+    m
 }
 
-/// For one row of squared distances: returns `(sum_j exp(-a d[j]), sum_j exp(-b (d[j] - shift)))`
-/// and adds `exp(-b (d[j] - shift))` to `cols[j]`. `a` is the MMD scale, `b` the KDE one.
+/// For one row of squared distances: returns `(sum_j 2^(a d[j]), sum_j 2^(b (d[j] - shift)))`
+/// and adds `2^(b (d[j] - shift))` to `cols[j]`. `a` is the MMD kernel's base-2 scale, `b` the
+/// KDE one (both negative, see [`log2_scale`]).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 pub(crate) fn dual_exp_row(d: &[f32], a: f32, b: f32, shift: f32, cols: &mut [f32]) -> (f64, f64) {
     // One register of lanes per sum: wider arrays make the compiler spill the exp's temporaries.
@@ -79,26 +106,26 @@ fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
 ) -> (f64, f64) {
     let mut sa = [0.0f32; L];
     let mut sb = [0.0f32; L];
-    let bs = b * shift;
+    let bs = -b * shift;
     if !COLS {
         let mut dc = d.chunks_exact(L);
         for dch in &mut dc {
             for l in 0..L {
-                sa[l] += exp_neg(-a * dch[l]);
-                sb[l] += exp_neg((-b).mul_add(dch[l], bs));
+                sa[l] += exp2_neg(a * dch[l]);
+                sb[l] += exp2_neg(b.mul_add(dch[l], bs));
             }
         }
         for &v in dc.remainder() {
-            sa[0] += exp_neg(-a * v);
-            sb[0] += exp_neg((-b).mul_add(v, bs));
+            sa[0] += exp2_neg(a * v);
+            sb[0] += exp2_neg(b.mul_add(v, bs));
         }
         return (sa.iter().map(|&v| v as f64).sum(), sb.iter().map(|&v| v as f64).sum());
     }
     let cols = &mut cols[..d.len()];
     let mut body = |dch: &[f32], cch: &mut [f32]| {
         for l in 0..L {
-            let ea = exp_neg(-a * dch[l]);
-            let eb = exp_neg((-b).mul_add(dch[l], bs));
+            let ea = exp2_neg(a * dch[l]);
+            let eb = exp2_neg(b.mul_add(dch[l], bs));
             sa[l] += ea;
             sb[l] += eb;
             cch[l] += eb;
@@ -110,7 +137,7 @@ fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
         body(dch, cch);
     }
     // The ragged tail runs through the same vector body, padded with infinite distances:
-    // their kernel values are exp(-87), negligible like every underflowing term.
+    // their kernel values are 2^-125, negligible like every underflowing term.
     let (dt, ct) = (dc.remainder(), cc.into_remainder());
     if !dt.is_empty() {
         let mut dpad = [f32::INFINITY; L];
@@ -123,12 +150,13 @@ fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
     (sa.iter().map(|&v| v as f64).sum(), sb.iter().map(|&v| v as f64).sum())
 }
 
-/// Adds `exp(-b (d[j] - shifts[j]))` to `cols[j]`: the column half of a stabilised log-sum-exp.
+/// Adds `2^(b (d[j] - shifts[j]))` to `cols[j]` (`b` a base-2 scale): the column half of a
+/// stabilised log-sum-exp.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
 pub(crate) fn shifted_exp_into_cols(d: &[f32], b: f32, shifts: &[f32], cols: &mut [f32]) {
     let n = d.len();
     for ((c, &dv), &s) in cols[..n].iter_mut().zip(d).zip(&shifts[..n]) {
-        *c += exp_neg(-b * (dv - s));
+        *c += exp2_neg(b * (dv - s));
     }
 }
 
@@ -233,24 +261,30 @@ mod tests {
     #[test]
     fn exp_is_accurate_over_its_range() {
         let mut worst = 0.0f64;
-        let mut x = 0.0f32;
-        while x > -87.0 {
-            let got = exp_neg(x) as f64;
-            let want = (x as f64).exp();
+        let mut y = 0.0f32;
+        while y > -125.0 {
+            let got = exp2_neg(y) as f64;
+            let want = (y as f64).exp2();
             worst = worst.max(((got - want) / want).abs());
-            x -= 0.001_7;
+            y -= 0.001_7;
         }
-        assert!(worst < 3e-7, "worst relative error {worst}");
-        assert!(exp_neg(-100.0) < 2e-38);
-        assert!(exp_neg(f32::NEG_INFINITY) < 2e-38);
-        assert_eq!(exp_neg(0.0), 1.0);
+        assert!(worst < 1.5e-7, "worst relative error {worst}");
+        assert!(exp2_neg(-200.0) < 3e-38);
+        assert!(exp2_neg(f32::NEG_INFINITY) < 3e-38);
+        assert_eq!(exp2_neg(0.0), 1.0);
+        assert_eq!(exp2_neg(-3.0), 0.125);
+        // Through the scales: exp(-s d) = 2^(log2_scale(s) d).
+        let (s, d) = (0.37f64, 5.5f32);
+        let got = exp2_neg(log2_scale(s) * d) as f64;
+        assert!((got / (-s * d as f64).exp() - 1.0).abs() < 5e-7, "{got}");
+        assert!((natural_scale(log2_scale(s)) / s - 1.0).abs() < 1e-7);
     }
 
     #[test]
     fn dual_exp_row_matches_scalar() {
         let d: Vec<f32> = (0..37).map(|i| i as f32 * 0.37).collect();
         let mut cols = vec![1.0f32; 37];
-        let (sa, sb) = dual_exp_row(&d, 0.5, 0.25, 1.0, &mut cols);
+        let (sa, sb) = dual_exp_row(&d, log2_scale(0.5), log2_scale(0.25), 1.0, &mut cols);
         let wa: f64 = d.iter().map(|&v| (-0.5 * v as f64).exp()).sum();
         let wb: f64 = d.iter().map(|&v| (-0.25 * (v as f64 - 1.0)).exp()).sum();
         assert!((sa - wa).abs() < 1e-5 * wa);
@@ -272,7 +306,9 @@ pub(crate) struct WindowCounts {
 
 /// Over non-negative floats as bits: counts zeros and nonzero values below `lo`, and appends
 /// the values in `lo..=hi` to `out` from `counts.inside` on (`out` must have room for all).
+/// `1 <= lo`: zero is never inside the window.
 pub(crate) fn window_filter(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
+    debug_assert!(lo >= 1);
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -280,8 +316,11 @@ pub(crate) fn window_filter(values: &[f32], lo: u32, hi: u32, out: &mut [u32], c
             unsafe { window_filter_avx512(values, lo, hi, out, counts) };
             return;
         }
-        if std::arch::is_x86_feature_detected!("avx2") && out.len() >= counts.inside + values.len() + 8 {
-            // SAFETY: the CPU supports AVX2 (checked above) and `out` has 8 spare slots past
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("popcnt")
+            && out.len() >= counts.inside + values.len() + 8
+        {
+            // SAFETY: the CPU supports AVX2 and POPCNT (checked above) and `out` has 8 spare slots past
             // every value this pass can write (each 8-lane store writes all 8 lanes).
             unsafe { window_filter_avx2(values, lo, hi, out, counts) };
             return;
@@ -311,37 +350,43 @@ static COMPRESS_LUT: [[u32; 8]; 256] = {
 };
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 unsafe fn window_filter_avx2(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
     use std::arch::x86_64::*;
-    // Unsigned comparisons as signed ones after flipping the sign bit.
-    let sign = _mm256_set1_epi32(i32::MIN);
-    let vlo = _mm256_set1_epi32((lo ^ 0x8000_0000) as i32);
-    let vhi = _mm256_set1_epi32((hi ^ 0x8000_0000) as i32);
-    let zero = _mm256_setzero_si256();
+    // The bits of non-negative floats compare as signed integers (the sign bit is clear), and
+    // so do `lo` and `hi` once capped at i32::MAX (above every float's bits but NaN's).
+    let cap = |x: u32| x.min(i32::MAX as u32) as i32;
+    let (vlo, vhi, zero) = (_mm256_set1_epi32(cap(lo)), _mm256_set1_epi32(cap(hi)), _mm256_setzero_si256());
+    // Per-lane counts of zeros and of values below `lo` (zeros included: `lo >= 1`), kept in
+    // vector registers (a true comparison is -1, subtracted), added up once at the end.
+    let (mut zeros, mut below) = (zero, zero);
+    let mut inside = counts.inside;
     let mut chunks = values.chunks_exact(8);
     for ch in &mut chunks {
         // SAFETY: `ch` holds 8 floats; the caller checked that `out` has room for 8 lanes
         // at `inside` (at most one past every value seen so far).
         unsafe {
             let v = _mm256_loadu_si256(ch.as_ptr().cast());
-            let vs = _mm256_xor_si256(v, sign);
-            let z = _mm256_cmpeq_epi32(v, zero);
-            let lt = _mm256_cmpgt_epi32(vlo, vs);
-            let gt = _mm256_cmpgt_epi32(vs, vhi);
-            let zm = _mm256_movemask_ps(_mm256_castsi256_ps(z)) as u32;
-            let ltm = _mm256_movemask_ps(_mm256_castsi256_ps(lt)) as u32;
-            let gtm = _mm256_movemask_ps(_mm256_castsi256_ps(gt)) as u32;
-            let below = ltm & !zm;
-            let inside = !(ltm | gtm) & 0xff;
-            let perm = _mm256_loadu_si256(COMPRESS_LUT[inside as usize].as_ptr().cast());
-            let packed = _mm256_permutevar8x32_epi32(v, perm);
-            _mm256_storeu_si256(out.as_mut_ptr().add(counts.inside).cast(), packed);
-            counts.zeros += zm.count_ones() as usize;
-            counts.below += below.count_ones() as usize;
-            counts.inside += inside.count_ones() as usize;
+            let lt = _mm256_cmpgt_epi32(vlo, v);
+            let gt = _mm256_cmpgt_epi32(v, vhi);
+            zeros = _mm256_sub_epi32(zeros, _mm256_cmpeq_epi32(v, zero));
+            below = _mm256_sub_epi32(below, lt);
+            let keep = !(_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(lt, gt))) as u32) & 0xff;
+            let perm = _mm256_loadu_si256(COMPRESS_LUT[keep as usize].as_ptr().cast());
+            _mm256_storeu_si256(out.as_mut_ptr().add(inside).cast(), _mm256_permutevar8x32_epi32(v, perm));
+            inside += keep.count_ones() as usize;
         }
     }
+    let lanes = |acc: __m256i| {
+        let mut l = [0u32; 8];
+        // SAFETY: `l` holds 8 lanes.
+        unsafe { _mm256_storeu_si256(l.as_mut_ptr().cast(), acc) };
+        l.iter().map(|&c| c as usize).sum::<usize>()
+    };
+    let (z, b) = (lanes(zeros), lanes(below));
+    counts.zeros += z;
+    counts.below += b - z;
+    counts.inside = inside;
     window_filter_scalar(chunks.remainder(), lo, hi, out, counts);
 }
 
@@ -575,17 +620,4 @@ fn cov_tile(a: &[f32], off: usize, b: &[f32], n: usize) -> [[f64; COV_COLS]; COV
         j = end;
     }
     total
-}
-
-/// The minimum of a row.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512dq+avx512vl", "x86_64+avx2+fma"))]
-pub(crate) fn row_min(d: &[f32]) -> f32 {
-    let mut mins = [f32::INFINITY; LANES];
-    let mut chunks = d.chunks_exact(LANES);
-    for ch in &mut chunks {
-        for l in 0..LANES {
-            mins[l] = mins[l].min(ch[l]);
-        }
-    }
-    chunks.remainder().iter().copied().fold(mins.iter().copied().fold(f32::INFINITY, f32::min), f32::min)
 }

@@ -8,6 +8,8 @@ use super::kernels::{WindowCounts, window_filter};
 
 /// Pairs sampled to bracket the median; the bracket then holds about 6% of all pairs.
 const SAMPLES: usize = 4096;
+/// Consecutive pairs of one row taken at each sampled position (one cache line).
+const RUN: usize = 4;
 /// Bracket half-width in standard deviations of the sample median's rank.
 const BRACKET_SIGMAS: f64 = 4.0;
 
@@ -22,8 +24,9 @@ impl PairMedian {
     /// Buffers for up to `max_points` pooled samples.
     pub(crate) fn new(max_points: usize) -> Self {
         let pairs = max_points * max_points.saturating_sub(1) / 2;
-        // 8 spare slots: the AVX2 filter stores whole 8-lane registers.
-        Self { sample: Vec::with_capacity(SAMPLES), window: vec![0; pairs + 8] }
+        // The sample's count varies around SAMPLES (random gaps); twice that is never reached in
+        // practice and caps it. 8 spare slots: the AVX2 filter stores whole 8-lane registers.
+        Self { sample: Vec::with_capacity(2 * SAMPLES), window: vec![0; pairs + 8] }
     }
 
     /// The median over every pair `i < j` of `n` points of the nonzero squared distances,
@@ -65,29 +68,42 @@ impl PairMedian {
         Some(select_pair(&mut self.window[..counts.inside], r1, r2))
     }
 
-    /// Bit patterns `lo..=hi` that contain the median with high probability.
+    /// Bit patterns `lo..=hi` that contain the median with high probability, from a sample of
+    /// about `SAMPLES` pairs taken in ascending order, `RUN` neighbours of one row at a time at
+    /// seeded random gaps (mean `RUN * pairs / SAMPLES`): a stratified sample, as good as a
+    /// uniform one for the bracket, that reads a quarter of the cache lines in address order
+    /// (the matrix is out of cache by now, and a random read over it costs a miss each).
     fn bracket<'a>(&mut self, n: usize, row: &impl Fn(usize) -> &'a [f32]) -> Option<(u32, u32)> {
         self.sample.clear();
+        let pairs = n * (n - 1) / 2;
+        let step = RUN * pairs / SAMPLES;
+        if step == 0 {
+            return None;
+        }
         let mut state: u64 = 0x2545_F491_4F6C_DD1D;
-        let mut next = || {
+        let mut gap = || {
             state ^= state << 13;
             state ^= state >> 7;
             state ^= state << 17;
-            ((state >> 32) as usize * n) >> 32
+            // Uniform on 1..2 step (mean step), by a multiply-shift of the high bits.
+            1 + (((state >> 32) * (2 * step as u64 - 1)) >> 32) as usize
         };
-        for _ in 0..3 * SAMPLES {
-            let (a, b) = (next(), next());
-            if a == b {
-                continue;
+        let (mut i, mut row_start, mut row_len) = (0, 0, n - 1);
+        let mut pos = gap() - 1;
+        while pos < pairs && self.sample.len() + RUN <= self.sample.capacity() {
+            while pos >= row_start + row_len {
+                row_start += row_len;
+                row_len -= 1;
+                i += 1;
             }
-            let (i, j) = (a.min(b), a.max(b));
-            let v = row(i)[j - i - 1].to_bits();
-            if v != 0 {
-                self.sample.push(v);
-                if self.sample.len() == SAMPLES {
-                    break;
+            let r = row(i);
+            for &x in &r[pos - row_start..(pos - row_start + RUN).min(row_len)] {
+                let v = x.to_bits();
+                if v != 0 {
+                    self.sample.push(v);
                 }
             }
+            pos += RUN - 1 + gap();
         }
         let m = self.sample.len();
         if m < SAMPLES / 2 {
@@ -248,14 +264,18 @@ mod tests {
 
     #[test]
     fn scalar_and_vector_filters_agree() {
-        let v: Vec<f32> = (0..1000).map(|i| ((i * 37) % 101) as f32).collect();
-        let (lo, hi) = (10.0f32.to_bits(), 60.0f32.to_bits());
-        // Room for the 8-lane stores of the AVX2 filter, so that path is the one tested.
-        let (mut a, mut b) = (vec![0u32; 1008], vec![0u32; 1008]);
-        let (mut ca, mut cb) = (WindowCounts::default(), WindowCounts::default());
-        window_filter(&v, lo, hi, &mut a, &mut ca);
-        super::super::kernels::window_filter_scalar_for_tests(&v, lo, hi, &mut b, &mut cb);
-        assert_eq!((ca.zeros, ca.below, ca.inside), (cb.zeros, cb.below, cb.inside));
-        assert_eq!(a[..ca.inside], b[..cb.inside]);
+        let v: Vec<f32> = (0..1003).map(|i| ((i * 37) % 101) as f32).collect();
+        // A window inside the values, the fallback's whole range, and one above every value.
+        for (lo, hi) in [(10.0f32.to_bits(), 60.0f32.to_bits()), (1, u32::MAX), (200.0f32.to_bits(), u32::MAX)] {
+            // Room for the 8-lane stores of the AVX2 filter, so that path is the one tested;
+            // counts carried in from an earlier pass are added to.
+            let (mut a, mut b) = (vec![0u32; 1019], vec![0u32; 1019]);
+            let start = WindowCounts { zeros: 1, below: 2, inside: 3 };
+            let (mut ca, mut cb) = (start, start);
+            window_filter(&v, lo, hi, &mut a, &mut ca);
+            super::super::kernels::window_filter_scalar_for_tests(&v, lo, hi, &mut b, &mut cb);
+            assert_eq!((ca.zeros, ca.below, ca.inside), (cb.zeros, cb.below, cb.inside));
+            assert_eq!(a[..ca.inside], b[..cb.inside]);
+        }
     }
 }

@@ -11,11 +11,12 @@
 //!    all three distances, with register-tiled dot products;
 //! 3. picks `gamma` and the KDE bandwidth (median by bracketed selection, `lambda_max` by
 //!    Lanczos on the smaller of the covariance and the Gram, both about the pooled mean);
-//! 4. sums the kernels with a vectorised `exp` (MMD) and a log-sum-exp (KDE KL).
+//! 4. sums the kernels with a vectorised `exp`, taken as `2^(c d)` with the scale in base 2
+//!    (MMD), and a log-sum-exp (KDE KL).
 //!
 //! What depends on prev alone (its pack, `Dxx`, `Dxx`'s values sorted for the median, its
-//! self-kernel sums when the scales are fixed) can be done ahead, in the idle time after the
-//! previous verdict: [`StacWorkspace::prepare_next`], then
+//! scatter for the formed covariance, its self-kernel sums when the scales are fixed) can be
+//! done ahead, in the idle time after the previous verdict: [`StacWorkspace::prepare_next`], then
 //! [`StacWorkspace::distances_from_prepared`] at the next query, bit-identical to
 //! [`StacWorkspace::distances`].
 //!

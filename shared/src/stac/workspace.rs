@@ -87,6 +87,9 @@ pub struct StacWorkspace {
     sq_dist: Vec<f32>,
     /// `D x D` pooled covariance when `D <= n` (the cheaper Lanczos operator).
     cov: Vec<f64>,
+    /// The tail's scatter about its own mean, `sum (x - m_prev)(x - m_prev)^T` (upper
+    /// triangle), when `tail.scatter` says so.
+    scatter_prev: Vec<f64>,
     /// The packs in column blocks for the covariance kernel (see `kernels::pack_column_blocks`).
     zc: Vec<f32>,
     /// Squared norms of the rows of `z` (each centred on its side's mean).
@@ -97,7 +100,7 @@ pub struct StacWorkspace {
     norms_pooled: Vec<f32>,
     row_min: Vec<f32>,
     col_min: Vec<f32>,
-    /// `1 + sum_j exp(-s d_ij)` over each point's own side (its own-KDE sum).
+    /// `1 + sum_j 2^(s d_ij)` over each point's own side (its own-KDE sum; `s` the KDE base-2 scale).
     own: Vec<f64>,
     /// Scratch of `n` floats for the covariance operator.
     zv: Vec<f64>,
@@ -117,7 +120,7 @@ pub struct StacWorkspace {
     /// Per row-block column sums of the kernel passes: each block sums its own rows, and blocks
     /// are added in block order, so results do not depend on threads.
     block_cols: Vec<f32>,
-    /// Per row `(sum exp(-a d), sum exp(-s d))` of the kernel passes.
+    /// Per row `(sum 2^(a d), sum 2^(s d))` of the kernel passes.
     row_sums: Vec<[f64; 2]>,
     /// What the prev rows of the buffers hold, if anything.
     tail: Option<Tail>,
@@ -134,10 +137,12 @@ pub struct StacWorkspace {
 struct Tail {
     /// Its samples.
     b1: usize,
-    /// The `(a, s)` kernel scales `own[..b1]` and `within` were summed at, if they were.
+    /// The base-2 `(a, s)` kernel scales `own[..b1]` and `within` were summed at, if they were.
     scales: Option<(f32, f32)>,
-    /// `b1 + 2 sum_{i<j} exp(-a d_ij)` over the tail.
+    /// `b1 + 2 sum_{i<j} 2^(a d_ij)` over the tail.
     within: f64,
+    /// Whether `scatter_prev` holds the tail's scatter.
+    scatter: bool,
     /// How many of the tail's pairs are in `dxx_sorted` (nonzero), if they were sorted.
     sorted: Option<usize>,
 }
@@ -211,34 +216,74 @@ fn fixed_scales(settings: &StacSettings, d: usize) -> Option<(f64, f64)> {
     }
 }
 
-/// The `(a, s)` of the kernels `exp(-a d)` (MMD) and `exp(-s d)` (KDE), if the scales are usable.
+/// The base-2 scales `(a, s)` of the kernels `exp(-gamma d) = 2^(a d)` (MMD) and
+/// `exp(-d / (2 bw^2)) = 2^(s d)` (KDE) (see `kernels::log2_scale`), if the scales are usable.
 fn kernel_scales(gamma: f64, bandwidth: f64) -> Option<(f32, f32)> {
-    (gamma.is_finite() && bandwidth > 0.0).then_some((gamma as f32, (0.5 / (bandwidth * bandwidth)) as f32))
+    (gamma.is_finite() && bandwidth > 0.0)
+        .then(|| (kernels::log2_scale(gamma), kernels::log2_scale(0.5 / (bandwidth * bandwidth))))
 }
 
-/// Copies `m` rows of `d` floats into panel-major order (see `kernels::panel_index`), the last
-/// panel's padding samples zero.
-fn transpose_panels(rows: &[f32], m: usize, d: usize, out: &mut [f32]) {
-    let panel = kernels::TILE_COLS;
-    for p in 0..m.div_ceil(panel) {
-        let out = &mut out[p * d * panel..(p + 1) * d * panel];
-        let samples = panel.min(m - p * panel);
-        for c in 0..d {
-            let o = &mut out[c * panel..(c + 1) * panel];
-            for (l, v) in o[..samples].iter_mut().enumerate() {
-                *v = rows[(p * panel + l) * d + c];
-            }
-            o[samples..].fill(0.0);
-        }
+/// Which operator [`StacWorkspace::pooled_lambda_max`] takes `lambda_max` of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum LambdaOperator {
+    /// The `n x n` Gram read off the squared distances (`2 D > n`).
+    Gram,
+    /// The covariance applied as `Z^T (Z v)` from the pooled pack.
+    OfPack,
+    /// The `D x D` covariance, formed.
+    Dense,
+}
+
+/// The cheapest `lambda_max` operator for `n` pooled samples of dimension `d` (costs per query,
+/// with `S` Lanczos steps: `S n^2` for the Gram, `2 S n D` for the pack, `n D^2 / 2 + S D^2`
+/// for the formed covariance).
+fn lambda_operator(d: usize, n: usize) -> LambdaOperator {
+    if 2 * d > n {
+        LambdaOperator::Gram
+    } else if d * (n / 2 + TYPICAL_LANCZOS_STEPS) >= 2 * TYPICAL_LANCZOS_STEPS * n {
+        LambdaOperator::OfPack
+    } else {
+        LambdaOperator::Dense
     }
 }
 
-/// `dst = src - mean` row by row (in float64, rounded once), and each row's squared norm.
-fn centre_rows(src: &[f32], mean: &[f64], d: usize, dst: &mut [f32], norms: &mut [f32]) {
-    for ((s, t), norm) in src.chunks_exact(d).zip(dst.chunks_exact_mut(d)).zip(norms) {
-        t.copy_from_slice(s);
-        kernels::centre(t, mean);
-        *norm = kernels::dot_f32(t, t) as f32;
+/// The upper block triangle of `Z^T Z` (`d x d`, see `kernels::covariance_rows`) of the `m`
+/// row-major rows `z` into `out`, through the column-block pack `zc`.
+fn scatter_into(parallel: bool, z: &[f32], m: usize, d: usize, zc: &mut [f32], out: &mut [f64]) {
+    let zc = &mut zc[..d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * m];
+    kernels::pack_column_blocks(&z[..m * d], m, d, zc);
+    let zc = &*zc;
+    for_chunks(parallel, &mut out[..d * d], kernels::COV_ROWS * d, |task, rows| {
+        kernels::covariance_rows(zc, m, d, task * kernels::COV_ROWS, rows);
+    });
+}
+
+/// `dst = src - mean` row by row (in float64, rounded once), each row's squared norm, and the
+/// centred rows again in panel-major order (see `kernels::panel_index`; the last panel's
+/// padding samples zero) in one pass: each row is written down its panel column while it is
+/// in L1 (the panel, `d x TILE_COLS`, stays there too), with no index arithmetic to check.
+fn centre_rows(src: &[f32], mean: &[f64], d: usize, dst: &mut [f32], norms: &mut [f32], panels: &mut [f32]) {
+    let panel = kernels::TILE_COLS;
+    let m = norms.len();
+    let (src, dst) = (&src[..m * d], &mut dst[..m * d]);
+    for (p, out) in panels.chunks_exact_mut(d * panel).take(m.div_ceil(panel)).enumerate() {
+        let first = p * panel;
+        let samples = panel.min(m - first);
+        if samples < panel {
+            for o in out.chunks_exact_mut(panel) {
+                o[samples..].fill(0.0);
+            }
+        }
+        let rows = src[first * d..(first + samples) * d].chunks_exact(d);
+        let targets = dst[first * d..(first + samples) * d].chunks_exact_mut(d);
+        for (l, ((s, t), norm)) in rows.zip(targets).zip(&mut norms[first..first + samples]).enumerate() {
+            t.copy_from_slice(s);
+            kernels::centre(t, mean);
+            *norm = kernels::dot_f32(t, t) as f32;
+            for (o, &v) in out.chunks_exact_mut(panel).zip(t.iter()) {
+                o[l] = v;
+            }
+        }
     }
 }
 
@@ -266,6 +311,7 @@ impl StacWorkspace {
             shift_curr: vec![0.0; d],
             sq_dist: vec![0.0; n * n],
             cov: vec![0.0; if d <= n { d * d } else { 0 }],
+            scatter_prev: vec![0.0; if d <= n { d * d } else { 0 }],
             zc: vec![0.0; if d <= n { d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n } else { 0 }],
             norms: vec![0.0; n],
             norms_cross: vec![0.0; max_batch],
@@ -357,10 +403,11 @@ impl StacWorkspace {
 
     /// Does now, with `batch` (all its samples) as the previous batch of the next query, the
     /// work that needs no other batch: packs its tail, forms `Dxx`, sorts its nonzero values
-    /// when `settings` take the median rule, and sums its self-kernels when neither kernel
-    /// scale depends on the data. Call it when the verdict of `batch`'s own query is out, then
-    /// [`StacWorkspace::distances_from_prepared`] with the next batch: the distances are
-    /// bit-identical to `distances(batch, next, settings)`. Allocates nothing.
+    /// when `settings` take the median rule, forms its scatter about its own mean when they
+    /// take `max_eig` at a dimension where the covariance is formed, and sums its self-kernels
+    /// when neither kernel scale depends on the data. Call it when the verdict of `batch`'s own
+    /// query is out, then [`StacWorkspace::distances_from_prepared`] with the next batch: the
+    /// distances are bit-identical to `distances(batch, next, settings)`. Allocates nothing.
     pub fn prepare_next(&mut self, batch: ChunkBatch<'_>, settings: &StacSettings) -> Result<(), StacError> {
         self.prepared = false;
         self.check(Side::Prev, batch, Rows::All(batch.batch()))?;
@@ -484,8 +531,7 @@ impl StacWorkspace {
         for (m, &s) in self.mean_prev.iter_mut().zip(sum.iter()) {
             *m = s / b1 as f64;
         }
-        centre_rows(&self.raw[..b1 * d], &self.mean_prev, d, &mut self.z[..b1 * d], &mut self.norms[..b1]);
-        transpose_panels(&self.z[..b1 * d], b1, d, &mut self.zt_prev);
+        centre_rows(&self.raw[..b1 * d], &self.mean_prev, d, &mut self.z, &mut self.norms[..b1], &mut self.zt_prev);
 
         // Dxx's upper triangle, DIST_ROWS rows per task. Tiles start on panels, so a row's
         // first tile may reach left of the diagonal into the lower triangle, which nothing reads.
@@ -516,7 +562,12 @@ impl StacWorkspace {
             radix_sort_bits(&mut self.dxx_sorted[..count], &mut self.sort_scratch);
             count
         });
-        self.tail = Some(Tail { b1, scales: None, within: 0.0, sorted });
+        self.tail = Some(Tail { b1, scales: None, within: 0.0, scatter: false, sorted });
+        // The dense covariance operator (chosen as if the next batch has as many samples)
+        // starts from the tail's own scatter.
+        if settings.needs_max_eig() && lambda_operator(d, 2 * b1) == LambdaOperator::Dense {
+            self.tail_scatter();
+        }
         if let Some((a, s)) = fixed_scales(settings, d).and_then(|(g, bw)| kernel_scales(g, bw)) {
             self.tail_sums(a, s);
         }
@@ -530,6 +581,15 @@ impl StacWorkspace {
         let tail = self.tail.as_mut().expect("a tail is loaded");
         tail.scales = Some((a, s));
         tail.within = within;
+    }
+
+    /// The tail's scatter about its own mean into `scatter_prev`, remembered in `tail`.
+    fn tail_scatter(&mut self) {
+        let b1 = self.tail.expect("a tail is loaded").b1;
+        let d = self.geometry.dim();
+        let parallel = self.split(2 * b1);
+        scatter_into(parallel, &self.z[..b1 * d], b1, d, &mut self.zc, &mut self.scatter_prev);
+        self.tail.as_mut().expect("a tail is loaded").scatter = true;
     }
 
     /// Scores `curr` against the loaded tail.
@@ -556,10 +616,9 @@ impl StacWorkspace {
             *m = (sp + sc) / n as f64;
         }
         let raw_curr = &self.raw[b1 * d..n * d];
-        centre_rows(raw_curr, &self.mean_curr, d, &mut self.z[b1 * d..n * d], &mut self.norms[b1..n]);
-        centre_rows(raw_curr, &self.mean_prev, d, &mut self.z_cross[..b2 * d], &mut self.norms_cross[..b2]);
-        transpose_panels(&self.z[b1 * d..n * d], b2, d, &mut self.zt_curr);
-        transpose_panels(&self.z_cross[..b2 * d], b2, d, &mut self.zt_cross);
+        let (z_curr, norms_curr) = (&mut self.z[b1 * d..n * d], &mut self.norms[b1..n]);
+        centre_rows(raw_curr, &self.mean_curr, d, z_curr, norms_curr, &mut self.zt_curr);
+        centre_rows(raw_curr, &self.mean_prev, d, &mut self.z_cross, &mut self.norms_cross[..b2], &mut self.zt_cross);
         self.squared_distances(b1, b2);
         let lambda = if settings.needs_max_eig() { self.pooled_lambda_max(b1, b2) } else { f64::NAN };
 
@@ -589,56 +648,65 @@ impl StacWorkspace {
     /// kernel (small `D`), the covariance applied as `Z^T (Z v)` straight from the pooled pack
     /// (`D <= n / 2`), and the `n x n` Gram read off the squared distances (larger `D`): on
     /// data centred on the pooled mean `G_ij = (|z_i|^2 + |z_j|^2 - d_ij) / 2`. Costs per
-    /// query, with `S` Lanczos steps: `n D^2 / 2 + S D^2`, `2 S n D` and `S n^2` multiply-adds.
+    /// query, with `S` Lanczos steps: `n D^2 / 2 + S D^2`, `2 S n D` and `S n^2` multiply-adds
+    /// (see [`lambda_operator`]); the formed covariance's tail half, `b1 D^2 / 2`, is done with
+    /// the tail (in [`StacWorkspace::prepare_next`] when there is one).
     fn pooled_lambda_max(&mut self, b1: usize, b2: usize) -> f64 {
         let n = b1 + b2;
         let (d, ld) = (self.geometry.dim(), self.ld);
         let scale = 1.0 / (n as f64 - 1.0).max(1.0);
-        if 2 * d > n {
-            // Each side's norms about the pooled mean, from its rows centred on its own mean.
-            for (side, shift) in [(&self.mean_prev, &mut self.shift_prev), (&self.mean_curr, &mut self.shift_curr)] {
-                for ((s, &m), &pooled) in shift.iter_mut().zip(side.iter()).zip(&self.mean) {
-                    *s = m - pooled;
+        for (side, shift) in [(&self.mean_prev, &mut self.shift_prev), (&self.mean_curr, &mut self.shift_curr)] {
+            for ((s, &m), &pooled) in shift.iter_mut().zip(side.iter()).zip(&self.mean) {
+                *s = m - pooled;
+            }
+        }
+        match lambda_operator(d, n) {
+            LambdaOperator::Gram => {
+                // Each side's norms about the pooled mean, from its rows centred on its own mean.
+                for (i, (norm, zi)) in self.norms_pooled[..n].iter_mut().zip(self.z.chunks_exact(d)).enumerate() {
+                    let shift = if i < b1 { &self.shift_prev[..d] } else { &self.shift_curr[..d] };
+                    *norm = kernels::shifted_sq_norm(zi, shift) as f32;
                 }
+                let op = GramFromDistances { d: &self.sq_dist, norms: &self.norms_pooled[..n], n, ld, scale };
+                lambda_max(&op, &mut self.lanczos)
             }
-            for (i, (norm, zi)) in self.norms_pooled[..n].iter_mut().zip(self.z.chunks_exact(d)).enumerate() {
-                let shift = if i < b1 { &self.shift_prev[..d] } else { &self.shift_curr[..d] };
-                *norm = kernels::shifted_sq_norm(zi, shift) as f32;
+            LambdaOperator::OfPack => {
+                let zp = &mut self.z_pooled[..n * d];
+                zp.copy_from_slice(&self.raw[..n * d]);
+                for zi in zp.chunks_exact_mut(d) {
+                    kernels::centre(zi, &self.mean);
+                }
+                let op = CovarianceOfPack {
+                    z: &self.z_pooled[..n * d],
+                    n,
+                    d,
+                    scale,
+                    zv: std::cell::RefCell::new(&mut self.zv[..n]),
+                };
+                lambda_max(&op, &mut self.lanczos)
             }
-            let op = GramFromDistances { d: &self.sq_dist, norms: &self.norms_pooled[..n], n, ld, scale };
-            return lambda_max(&op, &mut self.lanczos);
-        }
-        let zp = &mut self.z_pooled[..n * d];
-        zp.copy_from_slice(&self.raw[..n * d]);
-        for zi in zp.chunks_exact_mut(d) {
-            kernels::centre(zi, &self.mean);
-        }
-        if d * (n / 2 + TYPICAL_LANCZOS_STEPS) >= 2 * TYPICAL_LANCZOS_STEPS * n {
-            let op = CovarianceOfPack {
-                z: &self.z_pooled[..n * d],
-                n,
-                d,
-                scale,
-                zv: std::cell::RefCell::new(&mut self.zv[..n]),
-            };
-            return lambda_max(&op, &mut self.lanczos);
-        }
-        let parallel = self.split(n);
-        let cov = &mut self.cov[..d * d];
-        let zc = &mut self.zc[..d.div_ceil(kernels::COV_COLS) * kernels::COV_COLS * n];
-        kernels::pack_column_blocks(&self.z_pooled[..n * d], n, d, zc);
-        let zc = &*zc;
-        for_chunks(parallel, cov, kernels::COV_ROWS * d, |task, rows| {
-            kernels::covariance_rows(zc, n, d, task * kernels::COV_ROWS, rows);
-        });
-        for c1 in 0..d {
-            for c2 in c1..d {
-                let v = cov[c1 * d + c2] * scale;
-                cov[c1 * d + c2] = v;
-                cov[c2 * d + c1] = v;
+            LambdaOperator::Dense => {
+                // Scatter about the pooled mean = each side's scatter about its own mean plus
+                // `b (m_side - m)(m_side - m)^T`; the tail's own was formed with the tail.
+                if !self.tail.expect("a tail is loaded").scatter {
+                    self.tail_scatter();
+                }
+                let parallel = self.split(n);
+                scatter_into(parallel, &self.z[b1 * d..n * d], b2, d, &mut self.zc, &mut self.cov);
+                let cov = &mut self.cov[..d * d];
+                let (sp, dp, dc) = (&self.scatter_prev[..d * d], &self.shift_prev[..d], &self.shift_curr[..d]);
+                let (w1, w2) = (b1 as f64, b2 as f64);
+                for c1 in 0..d {
+                    for c2 in c1..d {
+                        let k = c1 * d + c2;
+                        let v = (sp[k] + cov[k] + w1 * dp[c1] * dp[c2] + w2 * dc[c1] * dc[c2]) * scale;
+                        cov[k] = v;
+                        cov[c2 * d + c1] = v;
+                    }
+                }
+                lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
             }
         }
-        lambda_max(&DenseOperator { m: cov, n: d }, &mut self.lanczos)
     }
 
     /// The blocks that need the current batch: `Dxy` (prev rows centred on prev's mean against
@@ -694,8 +762,7 @@ impl StacWorkspace {
         col_min.fill(f32::INFINITY);
         for i in 0..b1 {
             let row = &g[i * ld + b1..i * ld + n];
-            self.row_min[i] = kernels::row_min(row);
-            kernels::min_into(col_min, row);
+            self.row_min[i] = kernels::row_min_and_into(row, col_min);
         }
     }
 
@@ -716,8 +783,8 @@ impl StacWorkspace {
         }
     }
 
-    /// `b + 2 sum_{i<j} exp(-a d_ij)` over the points `r0..r1` of one side (returned), and each
-    /// point's `own = 1 + sum_{j != i} exp(-s d_ij)` over the side, in blocks of `SUM_ROWS` rows
+    /// `b + 2 sum_{i<j} 2^(a d_ij)` over the points `r0..r1` of one side (returned), and each
+    /// point's `own = 1 + sum_{j != i} 2^(s d_ij)` over the side, in blocks of `SUM_ROWS` rows
     /// from `r0`: each block sums its rows past the diagonal and their column terms, the blocks'
     /// column sums are added in block order.
     fn side_sums(&mut self, r0: usize, r1: usize, a: f32, s: f32) -> f64 {
@@ -751,7 +818,8 @@ impl StacWorkspace {
         within
     }
 
-    /// MMD from kernel `exp(-a d)`, forward and reverse KL from KDE kernel `exp(-s d)`.
+    /// MMD from kernel `2^(a d)`, forward and reverse KL from KDE kernel `2^(s d)` (base-2 scales,
+    /// see `kernels::log2_scale`).
     fn kernel_sums(&mut self, b1: usize, b2: usize, a: f32, s: f32) -> (f64, f64, f64) {
         let (n, ld) = (b1 + b2, self.ld);
         let tail = self.tail.expect("a tail is loaded");
@@ -769,7 +837,7 @@ impl StacWorkspace {
         let col_min = &self.col_min[..b2];
         let worst_row = row_min.iter().copied().fold(0.0f32, f32::max);
         let worst_col = col_min.iter().copied().fold(0.0f32, f32::max);
-        let shifted = !(worst_row * s < SAFE_EXPONENT && worst_col * s < SAFE_EXPONENT);
+        let shifted = !(worst_row * -s < SAFE_EXPONENT && worst_col * -s < SAFE_EXPONENT);
         let blocks = b1.div_ceil(SUM_ROWS);
         for_chunks2(
             parallel,
@@ -793,16 +861,18 @@ impl StacWorkspace {
                 }
             },
         );
+        // The shifts undone at the scale the kernel sums were taken at.
+        let s_nat = kernels::natural_scale(s);
         let mut cross = 0.0f64;
         for (i, &[ra, rb]) in self.row_sums[..b1].iter().enumerate() {
             cross += ra;
-            self.cross_row[i] = if shifted { rb.ln() - (s * row_min[i]) as f64 } else { rb.ln() };
+            self.cross_row[i] = if shifted { rb.ln() - s_nat * row_min[i] as f64 } else { rb.ln() };
         }
         let cross_col = &mut self.cross_col[..b2];
         cross_col.fill(0.0);
         sum_blocks_into(&self.block_cols[..blocks * b2], b2, cross_col);
         for (j, c) in cross_col.iter_mut().enumerate() {
-            *c = if shifted { c.ln() - (s * col_min[j]) as f64 } else { c.ln() };
+            *c = if shifted { c.ln() - s_nat * col_min[j] as f64 } else { c.ln() };
         }
         let (nb1, nb2) = (b1 as f64, b2 as f64);
         let mmd = within_prev / (nb1 * nb1) + within_curr / (nb2 * nb2) - 2.0 * cross / (nb1 * nb2);
