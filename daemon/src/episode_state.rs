@@ -329,9 +329,10 @@ impl EpisodeState {
     }
 
     /// Off the critical path, when the daemon has nothing else to serve after query t's
-    /// verdict was sent and its batch kept ([`EpisodeState::keep_previous`]): precomputes what scoring query t+1 needs from batch t
-    /// alone (STAC's tail terms, [`StacWorkspace::prepare_next`]), so the next check computes
-    /// only the terms that need the new batch. A failure here only means the next check takes
+    /// verdict was sent and its batch kept ([`EpisodeState::keep_previous`]): precomputes what
+    /// scoring query t+1 needs from batch t alone (STAC's tail terms,
+    /// [`StacWorkspace::prepare_next`]), so the next check computes only the terms that need
+    /// the new batch. A failure here only means the next check takes
     /// the full path (which reports any error).
     pub fn prepare_next(&mut self) {
         let batch_len = self.batch * self.geometry.chunk_len();

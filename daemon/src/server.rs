@@ -266,17 +266,15 @@ impl Daemon {
     }
 
     /// Runs the oldest due precompute ([`EpisodeState::prepare_next`]); false when none is due.
-    /// An episode that ended meanwhile is skipped; one whose next check came first took the
-    /// full path and is prepared for the check after it.
+    /// An episode whose next check came first took the full path and is prepared for the check
+    /// after it; an ended episode has left the queue (`finalise`).
     fn prepare_one(&mut self) -> bool {
-        while let Some(id) = self.awaiting_prepare.pop_front() {
-            if let Some(episode) = self.episodes.get_mut(&id) {
-                episode.prepare_queued = false;
-                episode.prepare_next();
-                return true;
-            }
+        let Some(id) = self.awaiting_prepare.pop_front() else { return false };
+        if let Some(episode) = self.episodes.get_mut(&id) {
+            episode.prepare_queued = false;
+            episode.prepare_next();
         }
-        false
+        true
     }
 
     /// Receives every waiting control request, then serves them in arrival order.
@@ -352,6 +350,11 @@ impl Daemon {
     /// Closes an episode: releases its borrowed request and hands its recording to the writer.
     fn finalise(&mut self, id: u64, success: Option<bool>, aborted: bool, why: &str) {
         let Some(mut episode) = self.episodes.remove(&id) else { return };
+        if episode.prepare_queued {
+            // Out of the idle-time queue too, so it never holds more than the open episodes
+            // (its preallocated capacity) however many episodes come and go between idle rounds.
+            self.awaiting_prepare.retain(|&queued| queued != id);
+        }
         if episode.release_previous()
             && let Some(c) = self.clients.get_mut(&episode.client)
         {
