@@ -60,6 +60,10 @@ struct Args {
     /// local model server, beside the same case with it off).
     #[arg(long)]
     no_vlm: bool,
+    /// Keep the work folder (each case's per-client samples, in query order, and the
+    /// daemon's config and log) and print where it is.
+    #[arg(long)]
+    keep_work: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -113,6 +117,7 @@ fn main() -> Result<()> {
                 out: args.out,
                 plot: !args.no_plot,
                 vlm: !args.no_vlm,
+                keep_work: args.keep_work,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };
             run::run(&options).map(|_| ())

@@ -64,6 +64,8 @@ pub struct Options {
     pub plot: bool,
     /// Also run pusht at the paced rate with the VLM monitor on (a local model server).
     pub vlm: bool,
+    /// Keep the work folder (per-client samples, daemon configs and logs) instead of deleting it.
+    pub keep_work: bool,
     /// The command line, for the report.
     pub command: String,
 }
@@ -495,7 +497,11 @@ pub fn run(options: &Options) -> Result<Report> {
     let wall = Instant::now();
     let mut machine =
         machine::describe(&options.sentineld.display().to_string(), if options.quick { "quick" } else { "full" });
-    let work = tempfile::Builder::new().prefix("sentinel-bench-").tempdir()?;
+    let mut work = tempfile::Builder::new().prefix("sentinel-bench-").tempdir()?;
+    if options.keep_work {
+        work.disable_cleanup(true);
+        eprintln!("sentinel-bench: keeping the work folder {}", work.path().display());
+    }
     let mut cases = plan_cases(options)?;
 
     // One pool per config, shared by every client of every case.

@@ -7,13 +7,10 @@ use std::time::Instant;
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::prelude::ipc;
-use sentinel_core::baselines::{output_variance, temporal_min};
 use sentinel_core::calibration::{QuantileRule, ThresholdBand};
-use sentinel_core::score::CumulativeScore;
+use sentinel_core::score::{CumulativeScores, PreviousExecuted, QueryValues};
 use sentinel_core::stac::{ChunkBatch, OverlapGeometry, StacError, StacSettings, StacWorkspace};
-use sentinel_core::wire::{
-    CheckHeader, CheckLayout, ErrorCode, FrameHeader, MAX_DETECTORS, Verdict, detector, verdict_flags,
-};
+use sentinel_core::wire::{CheckHeader, CheckLayout, ErrorCode, FrameHeader, MAX_DETECTORS, Verdict, verdict_flags};
 
 use crate::compute::ComputePool;
 use crate::episode_record::EpisodeRecord;
@@ -72,7 +69,7 @@ pub struct EpisodeState {
     bands: [Option<Arc<ThresholdBand>>; MAX_DETECTORS],
     alarm_detectors: u32,
     rule: Option<QuantileRule>,
-    scores: [CumulativeScore; MAX_DETECTORS],
+    scores: CumulativeScores,
     /// The index the next check must carry.
     pub next_query: u64,
     prev: PrevBatch,
@@ -150,7 +147,7 @@ impl EpisodeState {
             bands: scoring.bands,
             alarm_detectors: scoring.alarm_detectors,
             rule: scoring.rule,
-            scores: [CumulativeScore::new(); MAX_DETECTORS],
+            scores: CumulativeScores::new(),
             next_query: 0,
             prev: PrevBatch::None,
             last_activity: Instant::now(),
@@ -221,15 +218,17 @@ impl EpisodeState {
         &self.last_verdict
     }
 
-    /// Scores one accepted query (payload validated finite) into `verdict`.
+    /// Scores one accepted query (payload validated finite) into `verdict`: its values by the
+    /// one per-query rule ([`QueryValues`]), as the offline scorer computes them, then the
+    /// cumulative scores, thresholds and alarms.
     pub fn score(&mut self, layout: &CheckLayout, payload: &[f32], verdict: &mut Verdict) -> Result<(), Refusal> {
         let geometry = &self.geometry;
         let curr = ChunkBatch::new(layout.batch(payload), self.batch, geometry)
             .map_err(|e| Refusal::new(ErrorCode::DimsMismatch, e.to_string()))?;
-        let mut mask =
-            (1u32 << detector::STAC_MMD) | (1 << detector::STAC_KL_FORWARD) | (1 << detector::STAC_KL_REVERSE);
-        mask |= 1 << detector::OUTPUT_VARIANCE;
-        let values = &mut verdict.values;
+        let mut distances = None;
+        // At query 0 an episode that sends executed chunks has none before it yet.
+        let mut previous_executed =
+            if layout.executed_len > 0 { PreviousExecuted::NoneYet } else { PreviousExecuted::NotSent };
         if let Some((prev_batch, prev_executed)) = prev_slices(&self.prev, layout.batch_len) {
             let prev_batch = ChunkBatch::new(prev_batch, self.batch, geometry)
                 .map_err(|e| Refusal::new(ErrorCode::Internal, format!("previous batch: {e}")))?;
@@ -249,43 +248,29 @@ impl EpisodeState {
                     StacError::NonFinite { .. } => Refusal::new(ErrorCode::NonFinite, e.to_string()),
                     e => Refusal::new(ErrorCode::Internal, e.to_string()),
                 })?;
-            values[detector::STAC_MMD] = d.mmd;
-            values[detector::STAC_KL_FORWARD] = d.kl_forward;
-            values[detector::STAC_KL_REVERSE] = d.kl_reverse;
-            verdict.mmd_gamma = d.gamma;
-            verdict.kde_bandwidth = d.bandwidth;
-            if let Some(exec) = prev_executed {
-                values[detector::TEMPORAL_MIN] = temporal_min(exec, curr, geometry);
-                mask |= 1 << detector::TEMPORAL_MIN;
-            }
-        } else if layout.executed_len > 0 {
-            mask |= 1 << detector::TEMPORAL_MIN; // 0 at query 0, as offline
+            distances = Some(d);
+            previous_executed = prev_executed.map_or(PreviousExecuted::NotSent, PreviousExecuted::Chunk);
         }
-        values[detector::OUTPUT_VARIANCE] = output_variance(curr, geometry);
-        for (i, &s) in layout.scalars(payload).iter().enumerate() {
-            values[detector::SCALAR_BASE + i] = s as f64;
-            mask |= 1 << (detector::SCALAR_BASE + i);
-        }
+        let scalars = layout.scalars(payload).iter().map(|&s| f64::from(s));
+        let query = QueryValues::compute(geometry, curr, distances.as_ref(), previous_executed, scalars);
+        self.scores.add(&query);
+        verdict.values = query.values;
+        verdict.mmd_gamma = query.gamma;
+        verdict.kde_bandwidth = query.bandwidth;
         let mut alarms = 0u32;
-        for (slot, (score, value)) in self.scores.iter_mut().zip(values.iter()).enumerate() {
-            if mask & (1 << slot) == 0 {
-                continue;
-            }
-            let score = score.add(*value);
+        for slot in (0..MAX_DETECTORS).filter(|&slot| query.has(slot)) {
             if let Some(band) = &self.bands[slot] {
                 self.thresholds[slot] = band.at(self.next_query as usize);
             }
             if let Some(rule) = self.rule
-                && rule.alarm(score, self.thresholds[slot])
+                && rule.alarm(self.scores.value(slot), self.thresholds[slot])
             {
                 alarms |= 1 << slot;
             }
         }
-        for (out, score) in verdict.scores.iter_mut().zip(&self.scores) {
-            *out = score.value();
-        }
+        verdict.scores = self.scores.values();
         verdict.thresholds = self.thresholds;
-        verdict.detector_mask = mask;
+        verdict.detector_mask = query.mask;
         verdict.alarm_mask = alarms;
         verdict.alarm_detectors = self.alarm_detectors;
         verdict.flags = 0;

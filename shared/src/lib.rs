@@ -5,7 +5,8 @@
 //! - [`baselines`]: the non-distributional baselines of the paper (temporal min, output variance).
 //! - [`episode`]: the recorded-episode format (`sentinel.episode.v1`), readable with numpy alone.
 //! - [`episode_search`]: finding recorded episodes under the folders a tool is given.
-//! - [`score`]: scoring a recorded episode query by query, and cumulative scores.
+//! - [`score`]: the per-query scoring rule (values per verdict slot, cumulative scores) that
+//!   the daemon and the offline tools both call, and recorded episodes scored with it.
 //! - [`calibration`]: conformal and reference thresholds from successful rollouts.
 //! - [`metrics`]: episode-level detection metrics.
 //! - [`quantile`]: linear (numpy) and nearest-rank quantiles.

@@ -3,8 +3,10 @@
 //!
 //! - [`unique_prefix`]: a service-name prefix no other test, run or process uses;
 //! - [`DaemonConfig`]: the `sentineld.toml` the launcher writes, a typed overlay of the daemon's
-//!   layered configuration (keys left `None` keep the built-in default), serialised with
-//!   serde + toml, plus [`DaemonConfig::extra`] for whatever a caller sets beyond it;
+//!   configuration (keys left `None` are not written, so the daemon's defaults hold), serialised
+//!   with serde + toml, plus [`DaemonConfig::extra`] for whatever a caller sets beyond it. It
+//!   names only the keys launchers set, rather than reusing sentineld's own config types, so
+//!   that nothing here links the daemon;
 //! - [`find_sentineld`]: the binary, from an explicit path, `$SENTINELD_BIN`, or beside the
 //!   running executable (and one folder up: test executables live in `target/<profile>/deps`);
 //! - [`Launch`]: writes the config into a folder, spawns the daemon with its log in that

@@ -1,171 +1,16 @@
-//! Scoring a recorded episode query by query: STAC distances, baselines, per-query scalars,
-//! and their cumulative scores.
-//!
-//! Query 0 has no previous batch: its STAC distances (and `gamma`, `bandwidth`) are 0, and so is
-//! `temporal_min` (it needs the previous executed chunk). `output_variance` and the scalars count
-//! from query 0. Every cumulative score adds `max(value, 0)` per query ([`CumulativeScore`]).
+//! Scoring a recorded episode query by query ([`EpisodeScorer`]), one episode after another
+//! or many in parallel ([`score_many`]): each query's values by the one per-query rule
+//! ([`QueryValues`]), cumulated ([`CumulativeScores`]) into per-detector series.
 
 use std::collections::BTreeMap;
-use std::fmt;
-use std::str::FromStr;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde::Serialize;
 
-use crate::baselines;
+use super::{CumulativeScores, Detector, PreviousExecuted, QueryValues};
 use crate::episode::Episode;
 use crate::stac::{ChunkBatch, GeometryError, OverlapGeometry, StacError, StacSettings, StacWorkspace};
-
-/// A detector whose per-query value is cumulated and thresholded.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Detector {
-    /// STAC, MMD^2.
-    StacMmd,
-    /// STAC, forward KL `KL(curr || prev)`.
-    StacKlForward,
-    /// STAC, reverse KL `KL(prev || curr)`.
-    StacKlReverse,
-    /// Temporal non-distributional min (needs `executed.npy`).
-    TemporalMin,
-    /// Variance of the sampled chunks.
-    OutputVariance,
-    /// A per-query scalar of `scalars.npy`, by name.
-    Scalar(String),
-}
-
-/// A name that is not a detector.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown detector {0:?}; expected one of {names}, or scalar_<name>", names = Detector::FIXED_NAMES.join(", "))]
-pub struct UnknownDetector(pub String);
-
-impl Detector {
-    /// The names of the detectors other than scalars, in verdict-slot order (the list is the
-    /// wire format's, [`crate::wire::detector::FIXED_NAMES`]).
-    pub const FIXED_NAMES: [&'static str; 5] = crate::wire::detector::FIXED_NAMES;
-
-    /// Each verdict slot's detector name for an episode sending `scalars` (the inverse of
-    /// [`Detector::slot`]): the fixed detectors, then `scalar_<name>` per scalar.
-    pub fn slot_names(scalars: &[String]) -> Vec<Option<String>> {
-        Self::FIXED_NAMES
-            .iter()
-            .map(|n| Some((*n).to_owned()))
-            .chain(scalars.iter().map(|n| Some(format!("scalar_{n}"))))
-            .collect()
-    }
-
-    /// This detector's slot in a verdict's arrays (docs/wire.md): the fixed detectors first,
-    /// then the episode's scalars from [`crate::wire::detector::SCALAR_BASE`] in the order
-    /// given at BEGIN; `None` for a scalar the episode does not send.
-    pub fn slot(&self, scalars: &[String]) -> Option<usize> {
-        use crate::wire::detector as slot;
-        Some(match self {
-            Detector::StacMmd => slot::STAC_MMD,
-            Detector::StacKlForward => slot::STAC_KL_FORWARD,
-            Detector::StacKlReverse => slot::STAC_KL_REVERSE,
-            Detector::TemporalMin => slot::TEMPORAL_MIN,
-            Detector::OutputVariance => slot::OUTPUT_VARIANCE,
-            Detector::Scalar(name) => slot::SCALAR_BASE + scalars.iter().position(|n| n == name)?,
-        })
-    }
-
-    /// The three STAC detectors.
-    pub const STAC: [Detector; 3] = [Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
-
-    /// Whether this is one of the STAC distances.
-    pub fn is_stac(&self) -> bool {
-        matches!(self, Detector::StacMmd | Detector::StacKlForward | Detector::StacKlReverse)
-    }
-
-    /// The key of a STAC distance in `sentinel score --json` (`mmd`, `kl_forward`, `kl_reverse`);
-    /// the detector name for the others.
-    pub fn score_key(&self) -> String {
-        match self {
-            Detector::StacMmd => "mmd".into(),
-            Detector::StacKlForward => "kl_forward".into(),
-            Detector::StacKlReverse => "kl_reverse".into(),
-            other => other.to_string(),
-        }
-    }
-}
-
-impl fmt::Display for Detector {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Detector::StacMmd => f.write_str("stac_mmd"),
-            Detector::StacKlForward => f.write_str("stac_kl_forward"),
-            Detector::StacKlReverse => f.write_str("stac_kl_reverse"),
-            Detector::TemporalMin => f.write_str("temporal_min"),
-            Detector::OutputVariance => f.write_str("output_variance"),
-            Detector::Scalar(name) => write!(f, "scalar_{name}"),
-        }
-    }
-}
-
-impl FromStr for Detector {
-    type Err = UnknownDetector;
-    fn from_str(s: &str) -> Result<Self, UnknownDetector> {
-        match s {
-            "stac_mmd" => Ok(Detector::StacMmd),
-            "stac_kl_forward" => Ok(Detector::StacKlForward),
-            "stac_kl_reverse" => Ok(Detector::StacKlReverse),
-            "temporal_min" => Ok(Detector::TemporalMin),
-            "output_variance" => Ok(Detector::OutputVariance),
-            other => match other.strip_prefix("scalar_") {
-                Some(name) if !name.is_empty() => Ok(Detector::Scalar(name.to_string())),
-                _ => Err(UnknownDetector(other.to_string())),
-            },
-        }
-    }
-}
-
-impl Serialize for Detector {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_str(self)
-    }
-}
-
-impl<'de> Deserialize<'de> for Detector {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let s = String::deserialize(d)?;
-        s.parse().map_err(serde::de::Error::custom)
-    }
-}
-
-/// The cumulative score `eta` of one detector over an episode: the sum of `max(value, 0)`.
-///
-/// KL estimates can dip below 0 by estimator noise; clamping keeps `eta` non-decreasing, as
-/// the conformal guarantee assumes. A NaN value adds nothing (`f64::max` ignores NaN).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct CumulativeScore {
-    total: f64,
-    queries: usize,
-}
-
-impl CumulativeScore {
-    /// A score of 0 before any query.
-    pub fn new() -> Self {
-        Self::default()
-    }
-    /// Adds one query's value; returns the new cumulative score.
-    pub fn add(&mut self, value: f64) -> f64 {
-        self.total += value.max(0.0);
-        self.queries += 1;
-        self.total
-    }
-    /// The cumulative score so far.
-    pub fn value(&self) -> f64 {
-        self.total
-    }
-    /// How many values were added.
-    pub fn queries(&self) -> usize {
-        self.queries
-    }
-    /// Back to 0, for a new episode.
-    pub fn reset(&mut self) {
-        *self = Self::default();
-    }
-}
 
 /// How an episode is scored.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -331,25 +176,29 @@ impl EpisodeScorer {
         let chunk = geometry.chunk_len();
 
         let q_count = episode.queries;
+        // The slots [`QueryValues`] computes for this episode, each with its detector.
         let mut detectors = vec![Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
         if episode.executed.is_some() {
             detectors.push(Detector::TemporalMin);
         }
         detectors.push(Detector::OutputVariance);
         detectors.extend(meta.scalars.iter().map(|s| Detector::Scalar(s.clone())));
+        let slots: Vec<usize> = detectors.iter().map(|d| d.slot(&meta.scalars).expect("the episode's own")).collect();
         let mut values: Vec<Vec<f64>> = detectors.iter().map(|_| Vec::with_capacity(q_count)).collect();
+        let mut scores: Vec<Vec<f64>> = detectors.iter().map(|_| Vec::with_capacity(q_count)).collect();
+        let mut cumulative = CumulativeScores::new();
         let mut gamma = Vec::with_capacity(q_count);
         let mut bandwidth = Vec::with_capacity(q_count);
         let mut rows = subsample.then(|| Vec::with_capacity(q_count));
 
         for q in 0..q_count {
             let curr_all = ChunkBatch::new(episode.query_batch(q), stored, &geometry).expect("episode shape checked");
-            let mut d = crate::stac::StacDistances::default();
+            let mut distances = None;
             let mut prev_rows: &[usize] = &[];
             if q > 0 {
                 let prev_all =
                     ChunkBatch::new(episode.query_batch(q - 1), stored, &geometry).expect("episode shape checked");
-                d = if subsample {
+                let d = if subsample {
                     draw(&mut rng, &mut self.perm_prev, b);
                     draw(&mut rng, &mut self.perm_curr, b);
                     prev_rows = &self.perm_prev[..b];
@@ -358,6 +207,7 @@ impl EpisodeScorer {
                     ws.distances(prev_all, curr_all, &options.settings)
                 }
                 .map_err(|source| ScoreError::Stac { query: q, source })?;
+                distances = Some(d);
             } else if subsample {
                 draw(&mut rng, &mut self.perm_curr, b);
             }
@@ -374,35 +224,26 @@ impl EpisodeScorer {
             if let Some(rows) = rows.as_mut() {
                 rows.push((prev_rows.to_vec(), self.perm_curr[..b].to_vec()));
             }
-            gamma.push(if q > 0 { d.gamma } else { 0.0 });
-            bandwidth.push(if q > 0 { d.bandwidth } else { 0.0 });
-            for (det, out) in detectors.iter().zip(values.iter_mut()) {
-                let v = match det {
-                    Detector::StacMmd => d.mmd,
-                    Detector::StacKlForward => d.kl_forward,
-                    Detector::StacKlReverse => d.kl_reverse,
-                    Detector::TemporalMin => match q.checked_sub(1).and_then(|p| episode.executed_chunk(p)) {
-                        None => 0.0,
-                        Some(prev_exec) => baselines::temporal_min(prev_exec, curr, &geometry),
-                    },
-                    Detector::OutputVariance => baselines::output_variance(curr, &geometry),
-                    Detector::Scalar(name) => {
-                        let s = meta.scalars.iter().position(|n| n == name).expect("named in meta");
-                        episode.scalar(q, s).map_or(0.0, f64::from)
-                    }
-                };
-                out.push(v);
+            let previous_executed = match (q.checked_sub(1), episode.executed.is_some()) {
+                (_, false) => PreviousExecuted::NotSent,
+                (None, true) => PreviousExecuted::NoneYet,
+                (Some(p), true) => episode.executed_chunk(p).map_or(PreviousExecuted::NoneYet, PreviousExecuted::Chunk),
+            };
+            let scalars = (0..meta.scalars.len()).map(|s| episode.scalar(q, s).map_or(0.0, f64::from));
+            let query = QueryValues::compute(&geometry, curr, distances.as_ref(), previous_executed, scalars);
+            debug_assert_eq!(query.mask, slots.iter().fold(0, |m, s| m | (1 << s)), "query {q}'s slots");
+            cumulative.add(&query);
+            gamma.push(query.gamma);
+            bandwidth.push(query.bandwidth);
+            for ((&slot, v), c) in slots.iter().zip(values.iter_mut()).zip(scores.iter_mut()) {
+                v.push(query.values[slot]);
+                c.push(cumulative.value(slot));
             }
         }
         debug_assert_eq!(chunk, episode.chunk_len());
 
-        let mut value_map = BTreeMap::new();
-        let mut score_map = BTreeMap::new();
-        for (det, vals) in detectors.into_iter().zip(values) {
-            let mut acc = CumulativeScore::new();
-            score_map.insert(det.clone(), vals.iter().map(|&v| acc.add(v)).collect());
-            value_map.insert(det, vals);
-        }
+        let value_map = detectors.iter().cloned().zip(values).collect();
+        let score_map = detectors.into_iter().zip(scores).collect();
         Ok(EpisodeScores { queries: q_count, samples: b, gamma, bandwidth, values: value_map, scores: score_map, rows })
     }
 }
@@ -410,60 +251,7 @@ impl EpisodeScorer {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn each_name_parses_to_the_detector_in_its_slot() {
-        for (slot, name) in Detector::FIXED_NAMES.iter().enumerate() {
-            assert_eq!(name.parse::<Detector>().unwrap().slot(&[]), Some(slot), "{name}");
-        }
-        let scalars = ["entropy".to_string(), "ddpm_loss".to_string()];
-        let ddpm: Detector = "scalar_ddpm_loss".parse().unwrap();
-        assert_eq!(ddpm.slot(&scalars), Some(crate::wire::detector::SCALAR_BASE + 1));
-        assert_eq!(ddpm.slot(&scalars[..1]), None);
-        let names = Detector::slot_names(&scalars);
-        for (slot, name) in names.iter().enumerate() {
-            let name = name.as_deref().unwrap();
-            assert_eq!(name.parse::<Detector>().unwrap().slot(&scalars), Some(slot), "{name}");
-        }
-    }
     use crate::episode::EpisodeMeta;
-
-    #[test]
-    fn detector_names_round_trip() {
-        for name in Detector::FIXED_NAMES.iter().copied().chain(["scalar_ddpm_loss"]) {
-            assert_eq!(name.parse::<Detector>().unwrap().to_string(), name);
-        }
-        assert!("scalar_".parse::<Detector>().is_err());
-        assert!("stac".parse::<Detector>().is_err());
-    }
-
-    #[test]
-    fn cumulative_score_clamps_and_never_decreases() {
-        let mut s = CumulativeScore::new();
-        assert_eq!(s.add(1.5), 1.5);
-        assert_eq!(s.add(-0.25), 1.5);
-        assert_eq!(s.add(f64::NAN), 1.5);
-        assert_eq!(s.add(0.5), 2.0);
-        assert_eq!(s.queries(), 4);
-        s.reset();
-        assert_eq!(s.value(), 0.0);
-    }
-
-    proptest::proptest! {
-        #[test]
-        fn cumulative_score_is_the_clamped_running_sum(values in proptest::collection::vec(-10.0f64..10.0, 0..64)) {
-            let mut s = CumulativeScore::new();
-            let mut last = 0.0;
-            let mut sum = 0.0;
-            for &v in &values {
-                let now = s.add(v);
-                sum += v.max(0.0);
-                proptest::prop_assert!(now >= last);
-                proptest::prop_assert!((now - sum).abs() <= 1e-9 * sum.max(1.0));
-                last = now;
-            }
-        }
-    }
 
     fn episode(q: usize, b: usize) -> Episode {
         let meta = EpisodeMeta::new("t", 4, 2, 2, 10.0);
