@@ -308,7 +308,8 @@ impl EpisodeMeta {
     }
 
     /// Checks the values that the types alone do not: `1 <= k < h`, `action_dim >= 1`,
-    /// a positive finite rate and time limit, distinct non-empty scalar names.
+    /// a positive finite rate and time limit, distinct non-empty scalar names, at most
+    /// [`crate::wire::MAX_SCALARS`] of them (each is scored in a verdict slot of its own).
     pub fn check(&self) -> Result<(), MetaFieldError> {
         if self.format != EPISODE_FORMAT {
             return Err(MetaFieldError {
@@ -339,6 +340,16 @@ impl EpisodeMeta {
             && !(t.is_finite() && t > 0.0)
         {
             return Err(bad("time_limit_s", format!("{t} is not a positive number")));
+        }
+        if self.scalars.len() > crate::wire::MAX_SCALARS {
+            return Err(bad(
+                "scalars",
+                format!(
+                    "{} names, at most {} (each scalar is scored in a verdict slot of its own)",
+                    self.scalars.len(),
+                    crate::wire::MAX_SCALARS
+                ),
+            ));
         }
         for (i, name) in self.scalars.iter().enumerate() {
             if name.is_empty() || name.chars().any(|c| !(c.is_ascii_alphanumeric() || c == '_' || c == '-')) {
@@ -1161,6 +1172,7 @@ mod tests {
             (base.replace("\"h\": 16", "\"h\": \"16\""), "`h`"),
             (base.replace(", \"rate_hz\": 10", ""), "`rate_hz`"),
             (base.replace("v1", "v9"), "unknown format"),
+            (base.replace('}', r#", "scalars": ["a", "b", "c", "d", "e", "f", "g", "h", "i"]}"#), "9 names, at most 8"),
             (base.replace('}', ", \"success\": 1}"), "`success`"),
             (base[..20].to_string(), "malformed JSON"),
         ];

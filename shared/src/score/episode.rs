@@ -65,6 +65,9 @@ pub enum ScoreError {
         "actions.npy stores {stored} samples per query, fewer than the {requested} to compare (--samples / task batch)"
     )]
     Samples { requested: usize, stored: usize },
+    /// More scalars than verdict slots (the format allows at most [`crate::wire::MAX_SCALARS`]).
+    #[error("episode.json names {count} scalars, at most {max} can be scored", max = crate::wire::MAX_SCALARS)]
+    TooManyScalars { count: usize },
     /// STAC rejected a query's batches.
     #[error("actions.npy, query {query}: {source}")]
     Stac {
@@ -155,6 +158,9 @@ impl EpisodeScorer {
     pub fn score(&mut self, episode: &Episode, options: &ScoreOptions) -> Result<EpisodeScores, ScoreError> {
         let meta = &episode.meta;
         let geometry = OverlapGeometry::new(meta.h, meta.k, meta.action_dim, options.mask.as_deref())?;
+        if meta.scalars.len() > crate::wire::MAX_SCALARS {
+            return Err(ScoreError::TooManyScalars { count: meta.scalars.len() });
+        }
         let stored = episode.batch;
         let b = options.samples.unwrap_or(stored);
         if b > stored || b == 0 {
@@ -333,5 +339,14 @@ mod tests {
         assert_ne!(other.rows, a.rows);
         let err = scorer.score(&ep, &ScoreOptions { samples: Some(11), ..opts }).unwrap_err();
         assert!(matches!(err, ScoreError::Samples { requested: 11, stored: 10 }));
+    }
+
+    #[test]
+    fn more_scalars_than_verdict_slots_are_refused() {
+        let mut ep = episode(2, 4);
+        ep.meta.scalars = (0..9).map(|i| format!("s{i}")).collect();
+        ep.scalars = Some(vec![0.0; 2 * 9]);
+        let err = EpisodeScorer::new().score(&ep, &ScoreOptions::default()).unwrap_err();
+        assert!(matches!(err, ScoreError::TooManyScalars { count: 9 }), "{err}");
     }
 }
