@@ -230,10 +230,10 @@ impl EpisodeScorer {
             if let Some(rows) = rows.as_mut() {
                 rows.push((prev_rows.to_vec(), self.perm_curr[..b].to_vec()));
             }
-            let previous_executed = match (q.checked_sub(1), episode.executed.is_some()) {
-                (_, false) => PreviousExecuted::NotSent,
-                (None, true) => PreviousExecuted::NoneYet,
-                (Some(p), true) => episode.executed_chunk(p).map_or(PreviousExecuted::NoneYet, PreviousExecuted::Chunk),
+            let previous_executed = match q.checked_sub(1).and_then(|p| episode.executed_chunk(p)) {
+                Some(chunk) => PreviousExecuted::Chunk(chunk),
+                None if episode.executed.is_some() => PreviousExecuted::NoneYet, // query 0
+                None => PreviousExecuted::NotSent,
             };
             let scalars = (0..meta.scalars.len()).map(|s| episode.scalar(q, s).map_or(0.0, f64::from));
             let query = QueryValues::compute(&geometry, curr, distances.as_ref(), previous_executed, scalars);

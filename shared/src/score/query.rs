@@ -7,7 +7,7 @@
 
 use crate::baselines;
 use crate::stac::{ChunkBatch, OverlapGeometry, StacDistances};
-use crate::wire::{MAX_DETECTORS, detector as slot};
+use crate::wire::{MAX_DETECTORS, MAX_SCALARS, detector as slot};
 
 /// What the episode holds of the chunk executed after the previous query: the input of the
 /// temporal-min baseline.
@@ -40,7 +40,7 @@ impl QueryValues {
     /// The values of one query whose current batch is `curr`: the STAC `distances` to the
     /// previous batch (`None` at query 0), the temporal-min baseline against the previously
     /// executed chunk, the output variance, and the episode's per-query `scalars` in the order
-    /// given at BEGIN (at most [`crate::wire::MAX_SCALARS`]; any beyond are ignored).
+    /// given at BEGIN (at most [`MAX_SCALARS`]; any beyond are ignored).
     pub fn compute(
         geometry: &OverlapGeometry,
         curr: ChunkBatch<'_>,
@@ -67,7 +67,7 @@ impl QueryValues {
         }
         q.values[slot::OUTPUT_VARIANCE] = baselines::output_variance(curr, geometry);
         q.mask |= 1 << slot::OUTPUT_VARIANCE;
-        for (i, s) in (slot::SCALAR_BASE..MAX_DETECTORS).zip(scalars) {
+        for (i, s) in (slot::SCALAR_BASE..slot::SCALAR_BASE + MAX_SCALARS).zip(scalars) {
             q.values[i] = s;
             q.mask |= 1 << i;
         }
@@ -104,6 +104,9 @@ mod tests {
         assert!(q.has(slot::SCALAR_BASE) && !q.has(slot::SCALAR_BASE + 1));
         let q = QueryValues::compute(&g, curr, None, PreviousExecuted::NotSent, []);
         assert!(!q.has(slot::TEMPORAL_MIN) && !q.has(slot::SCALAR_BASE));
+        // Scalars beyond MAX_SCALARS have no slot.
+        let q = QueryValues::compute(&g, curr, None, PreviousExecuted::NotSent, (0..12).map(f64::from));
+        assert_eq!(q.mask >> slot::SCALAR_BASE, (1 << MAX_SCALARS) - 1);
     }
 
     #[test]
