@@ -5,6 +5,9 @@
 # tests/python (the offline tools against NumPy).
 #   scripts/test-python.sh                   # everything
 #   scripts/test-python.sh -k offline -x     # extra arguments go to pytest (and skip the wheel)
+#   scripts/test-python.sh --install-only    # only build and install the extension into .venv
+#                                            # (scripts/test-all.sh, before `cargo test`, so the
+#                                            # bench's Python-client rows run)
 # A full run ends with scripts/test-wheel.sh: the release wheel built, installed into a fresh
 # virtualenv with numpy, and smoke-tested (SENTINEL_SKIP_WHEEL=1 skips it).
 # SENTINEL_PY_PROFILE=release builds the extension optimised (default: dev, sharing
@@ -16,7 +19,13 @@ cd "$root"
 python="$("$root/scripts/python-env.sh" | tail -n 1)"
 venv="$root/.venv"
 
-if [[ -z "${SENTINELD_BIN:-}" || -z "${SENTINEL_BIN:-}" ]]; then
+install_only=0
+if [[ "${1:-}" == "--install-only" ]]; then
+    [[ $# -eq 1 ]] || { echo "test-python.sh: --install-only takes no other arguments" >&2; exit 2; }
+    install_only=1
+fi
+
+if [[ $install_only == 0 && ( -z "${SENTINELD_BIN:-}" || -z "${SENTINEL_BIN:-}" ) ]]; then
     cargo build --quiet -p sentineld --bin sentineld -p sentinel-cli --bin sentinel
 fi
 
@@ -26,6 +35,14 @@ flags=()
 # maturin develop installs into the venv named by VIRTUAL_ENV (an editable install: the package
 # sources under client-py/python plus the built _native extension).
 (cd "$root/client-py" && VIRTUAL_ENV="$venv" "$venv/bin/maturin" develop --quiet "${flags[@]}")
+if [[ $install_only == 1 ]]; then
+    # The same probe the bench runs (bench/latency_python.py --probe), so a broken install
+    # stops here rather than as skipped rows later.
+    probe="$("$python" "$root/bench/latency_python.py" --probe)"
+    [[ "$probe" == ok ]] || { echo "test-python.sh: the package \`sentinel\` is not importable: $probe" >&2; exit 1; }
+    echo "test-python.sh: package \`sentinel\` installed into $venv (editable)"
+    exit 0
+fi
 
 suites=(client-py/tests)
 [[ -d tests/python ]] && suites+=(tests/python)

@@ -75,6 +75,59 @@ enum Mode {
         #[arg(long)]
         plan: PathBuf,
     },
+    /// The storm cases of issue 21: an end storm (`--clients` processes check at 10 Hz,
+    /// `--leave` of them END and exit at once) and a join burst (`--join` processes at once).
+    Storm {
+        /// Clients of the end storm (0: none).
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        /// How many of them leave at once.
+        #[arg(long, default_value_t = 32)]
+        leave: usize,
+        /// Processes of the join burst (0: none).
+        #[arg(long, default_value_t = 64)]
+        join: usize,
+        /// Checks per joining process.
+        #[arg(long, default_value_t = 10)]
+        join_checks: usize,
+        /// Seconds of steady state before the leave.
+        #[arg(long, default_value_t = 3.0)]
+        steady_s: f64,
+        /// Seconds the survivors go on checking after the leave.
+        #[arg(long, default_value_t = 5.0)]
+        after_s: f64,
+        /// Checks per second per client.
+        #[arg(long, default_value_t = 10.0)]
+        rate_hz: f64,
+        /// Record every episode (a `[recording] dir` in the work folder).
+        #[arg(long)]
+        record: bool,
+        /// The daemon's `[service] nice` (default: the shipped value).
+        #[arg(long, allow_hyphen_values = true)]
+        nice: Option<i32>,
+        /// The daemon binary (default: next to this one, or $SENTINELD_BIN).
+        #[arg(long)]
+        sentineld: Option<PathBuf>,
+        /// Write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// (internal) One client process of a storm case.
+    #[command(hide = true)]
+    StormClient {
+        /// Service prefix.
+        #[arg(long)]
+        prefix: String,
+        /// Index of the process.
+        #[arg(long)]
+        index: usize,
+        /// Checks to make (0: until `END` on stdin).
+        #[arg(long)]
+        checks: usize,
+        /// Checks per second.
+        #[arg(long)]
+        rate_hz: f64,
+    },
     /// (internal) The bare iceoryx2 echo server (the floor).
     #[command(hide = true)]
     EchoServer {
@@ -95,6 +148,41 @@ fn main() -> Result<()> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     match args.mode {
         Some(Mode::Client { plan }) => sentinel_bench::client::run_client_process(&plan),
+        Some(Mode::StormClient { prefix, index, checks, rate_hz }) => {
+            sentinel_bench::storm::run_client(&prefix, index, checks, rate_hz)
+        }
+        Some(Mode::Storm {
+            clients,
+            leave,
+            join,
+            join_checks,
+            steady_s,
+            after_s,
+            rate_hz,
+            record,
+            nice,
+            sentineld,
+            json,
+        }) => {
+            let work = tempfile::tempdir()?;
+            let options = sentinel_bench::storm::StormOptions {
+                sentineld: match sentineld {
+                    Some(p) => p,
+                    None => sentinel_launcher::find_sentineld(None)?,
+                },
+                clients,
+                leave,
+                join,
+                join_checks,
+                steady_s,
+                after_s,
+                rate_hz,
+                record,
+                nice,
+                out: json,
+            };
+            sentinel_bench::storm::run(&options, work.path()).map(|_| ())
+        }
         Some(Mode::EchoServer { prefix, wake, max_clients }) => echo::run_server_process(&prefix, wake, max_clients),
         None => {
             let options = Options {

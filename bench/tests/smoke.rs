@@ -1,28 +1,12 @@
 //! End to end: a tiny case with the real sentineld, real client processes and the echo server;
 //! checks the report's JSON shape and internal consistency (never timings).
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::Value;
 
-/// `sentineld` of the same profile as this test, built if missing (the harness spawns it).
-fn sentineld() -> PathBuf {
-    let exe = Path::new(env!("CARGO_BIN_EXE_sentinel-bench"));
-    let path = exe.parent().unwrap().join("sentineld");
-    if !path.exists() {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join("Cargo.toml");
-        let mut build = Command::new(cargo);
-        build.args(["build", "-p", "sentineld", "--manifest-path"]).arg(&manifest);
-        if path.parent().and_then(|p| p.file_name()).is_some_and(|n| n == "release") {
-            build.arg("--release");
-        }
-        assert!(build.status().expect("cargo runs").success(), "building sentineld");
-    }
-    assert!(path.exists(), "{} missing after the build", path.display());
-    path
-}
+mod common;
+use common::sentineld;
 
 fn percentiles(run: &Value, key: &str) -> Option<[f64; 4]> {
     let p = &run[key];
@@ -130,10 +114,25 @@ fn tiny_run_writes_the_report() {
         assert!((0.0..=200.0).contains(&cpu), "{run}");
     }
     // Python runs appear when .venv exists; without the Python client they carry a note.
-    for run in runs.iter().filter(|r| r["client"] == "python") {
+    let python: Vec<&Value> = runs.iter().filter(|r| r["client"] == "python").collect();
+    for run in &python {
         if run["rtt_us"].is_null() {
             assert!(run["note"].as_str().is_some_and(|n| !n.is_empty()), "{run}");
         }
+    }
+    // scripts/test-all.sh installs the package first and sets SENTINEL_REQUIRE_PYTHON=1: there
+    // a skipped Python row is a failure, so that path cannot go untested silently.
+    if std::env::var("SENTINEL_REQUIRE_PYTHON").is_ok_and(|v| v == "1") {
+        assert_eq!(python.len(), 4, "the Python client's 4 variants ran (SENTINEL_REQUIRE_PYTHON=1): {report}");
+        for run in &python {
+            assert!(run["note"].is_null(), "a Python row was skipped (SENTINEL_REQUIRE_PYTHON=1): {run}");
+            percentiles(run, "rtt_us").expect("Python rtt measured");
+        }
+        let notes = report["notes"].as_array().map(Vec::as_slice).unwrap_or_default();
+        assert!(
+            !notes.iter().any(|n| n.as_str().is_some_and(|n| n.contains("skipped"))),
+            "nothing Python skipped (SENTINEL_REQUIRE_PYTHON=1): {notes:?}"
+        );
     }
     assert!(report["targets"].as_array().is_some_and(|t| !t.is_empty()));
     assert!(dir.path().join("latency-cdf.svg").exists());

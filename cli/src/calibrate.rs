@@ -199,8 +199,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
         }
     };
     outln!(
-        "calibrated {} on {m} successful episodes ({} skipped: failed, unlabelled or aborted), delta = {}",
+        "calibrated {} on {} ({} skipped: failed, unlabelled or aborted), delta = {}",
         file.task,
+        sentinel_core::calibration::counted(m, "successful episode", "successful episodes"),
         skipped.len(),
         args.delta
     );

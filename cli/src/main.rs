@@ -4,6 +4,7 @@
 //! - `sentinel calibrate EPISODES... --out FILE` writes alarm thresholds from successful episodes;
 //! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots);
 //! - `sentinel status` shows a running `sentineld`;
+//! - `sentinel top` watches one live (its event stream and status), `--once` as plain text;
 //! - `sentinel vlm EPISODE` asks the configured VLM about a recorded episode;
 //! - `sentinel demo` runs the end-to-end demo of the `sentinel-sim` crate, `sentinel budget`
 //!   its sample-budget study.
@@ -26,6 +27,7 @@ mod plots;
 mod score;
 mod settings;
 mod status;
+mod top;
 mod vlm;
 
 use clap::{Parser, Subcommand};
@@ -49,6 +51,9 @@ enum Command {
     Evaluate(evaluate::Args),
     /// Show the running sentineld: clients, open episodes, checks served, compute-time percentiles.
     Status(status::Args),
+    /// Watch a running sentineld live: its load, every open episode's scores against their
+    /// thresholds, alarms, VLM answers, ended episodes (`--once`: one plain-text frame).
+    Top(top::Args),
     /// The end-to-end demo: a simulated robot, a diffusion policy, the daemon watching it.
     #[cfg(feature = "demo")]
     Demo(sentinel_sim::demo::DemoArgs),
@@ -84,6 +89,7 @@ fn main() -> std::process::ExitCode {
         Command::Calibrate(args) => calibrate::run(args),
         Command::Evaluate(args) => evaluate::run(args),
         Command::Status(args) => status::run(args),
+        Command::Top(args) => top::run(&args).map(|()| std::process::ExitCode::SUCCESS),
         #[cfg(feature = "demo")]
         Command::Demo(args) => sentinel_sim::demo::run(&args).map(|_| std::process::ExitCode::SUCCESS),
         #[cfg(feature = "demo")]

@@ -81,3 +81,39 @@ fn score_without_a_matching_preset_uses_the_defaults_and_says_so() {
     assert!(settings_line(&out).starts_with("settings: no task preset, built-in defaults: "));
     assert!(String::from_utf8_lossy(&out.stderr).contains("are not the preset's (16, 8, 2)"));
 }
+
+/// `sentinel score PATH`'s stderr, expecting a failure.
+fn score_error(path: &Path) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_sentinel")).arg("score").arg(path).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    err
+}
+
+#[test]
+fn score_on_something_that_is_not_an_episode_names_what_is_missing() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A folder of episodes (a recording folder): the missing file and a way out.
+    let recordings = tmp.path().join("rec");
+    write_episode(&recordings, "ep-1", "pusht", (16, 8, 2));
+    write_episode(&recordings, "ep-2", "pusht", (16, 8, 2));
+    let err = score_error(&recordings);
+    assert!(err.contains(&format!("{}: missing file", recordings.join("episode.json").display())), "{err}");
+    assert!(err.contains("holds 2 episode folders, e.g. ep-1"), "{err}");
+    // An empty folder: the missing file.
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = score_error(&empty);
+    assert!(err.contains(&format!("{}: missing file", empty.join("episode.json").display())), "{err}");
+    assert!(err.contains("is not an episode folder"), "{err}");
+    // No such path, and a file: said as such, with what an episode is.
+    let absent = tmp.path().join("absent");
+    let err = score_error(&absent);
+    assert!(err.contains(&format!("{}: no such folder", absent.display())), "{err}");
+    assert!(err.contains("episode.json and actions.npy") && !err.contains("missing file"), "{err}");
+    let file = tmp.path().join("file.txt");
+    std::fs::write(&file, "x").unwrap();
+    let err = score_error(&file);
+    assert!(err.contains(&format!("{}: a file, not a folder", file.display())), "{err}");
+}

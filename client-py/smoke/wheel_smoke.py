@@ -1,7 +1,12 @@
 """Smoke test of the installed `sentinel-robot-monitor` wheel (scripts/test-wheel.sh runs it in a fresh
-virtualenv): the package imports from site-packages, says its version, computes the offline STAC
-of a small batch as a NumPy formula does, and checks queries against a real sentineld
-(synchronous and asynchronous). Exits non-zero on the first failure.
+virtualenv whose PATH has only that venv's bin and /usr/bin:/bin: no cargo, no target/): the
+package imports from site-packages, says its version, computes the offline STAC of a small
+batch as a NumPy formula does; the wheel's own programs are on PATH and say the package version
+(`sentineld --version`, `sentinel --version`); the wheel's `sentineld` starts with nothing but
+its built-in default from an empty folder (`--prefix` only); the README's snippet and a
+synchronous and an asynchronous check run against the wheel's `sentineld`, which records them;
+and the wheel's `sentinel calibrate` calibrates on those recordings. Exits non-zero on the first
+failure.
 
     python -I client-py/smoke/wheel_smoke.py --cargo-toml Cargo.toml [--sentineld BIN]
 """
@@ -12,6 +17,7 @@ import argparse
 import importlib.metadata
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -55,32 +61,88 @@ def close(got: float, want: float, rtol: float = 1e-4) -> bool:
     return abs(got - want) <= rtol * max(abs(want), 1e-9)
 
 
+def unique_prefix(name: str) -> str:
+    return f"sentinel-wheel-smoke/{name}-{os.getpid()}-{time.time_ns() % 10**9}"
+
+
+def wait_up(proc: subprocess.Popen, prefix: str, log: Path) -> None:
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            sentinel.daemon_status(prefix, timeout_s=0.5)
+            return
+        except sentinel.MonitorUnavailable:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                sys.exit(f"wheel smoke test FAILED: sentineld did not come up:\n{log.read_text()}")
+            time.sleep(0.05)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
 def start_daemon(binary: str, folder: Path) -> tuple[subprocess.Popen, str]:
-    prefix = f"sentinel-wheel-smoke/{os.getpid()}-{time.time_ns() % 10**9}"
+    """The daemon with a config file: its own prefix, recording into folder/rec."""
+    prefix = unique_prefix("rec")
     config = folder / "sentineld.toml"
     config.write_text(
         f'[service]\nprefix = "{prefix}"\ntick_ms = 20\nliveness_ms = 100\n'
         f'[tasks]\ndir = ""\ncalibration_dir = "{folder / "cal"}"\n[recording]\ndir = "{folder / "rec"}"\n'
     )
     (folder / "cal").mkdir()
-    log = open(folder / "sentineld.log", "wb")
-    proc = subprocess.Popen([binary, "--config", str(config)], stdout=subprocess.DEVNULL, stderr=log)
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            sentinel.daemon_status(prefix, timeout_s=0.5)
-            return proc, prefix
-        except sentinel.MonitorUnavailable:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                sys.exit(f"sentineld did not come up:\n{(folder / 'sentineld.log').read_text()}")
-            time.sleep(0.05)
+    log = folder / "sentineld.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([binary, "--config", str(config)], stdout=subprocess.DEVNULL, stderr=out)
+    wait_up(proc, prefix, log)
+    return proc, prefix
+
+
+def run(cmd: list, **kw) -> str:
+    done = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    if done.returncode != 0:
+        sys.exit(f"wheel smoke test FAILED: {' '.join(map(str, cmd))} exited {done.returncode}:\n{done.stdout}{done.stderr}")
+    return done.stdout
+
+
+def readme_snippet(prefix: str, seed: int) -> None:
+    """The README's Python snippet ("From Python"), with a synthetic policy and the smoke's prefix."""
+
+    class Policy:
+        rng = np.random.default_rng(seed)
+
+        def sample(self, obs):
+            return self.rng.normal(0.0, 0.1, size=(256, 16, 2)) + obs  # the pusht preset's B x h x A
+
+    policy, obs = Policy(), 0.0
+
+    def task_succeeded() -> bool:
+        return True
+
+    mon = sentinel.connect(prefix, timeout_s=10.0)
+    with mon.episode(task="pusht", description="push the block to the goal", time_limit_s=30.0) as ep:
+        if ep.uncalibrated:
+            pass  # the README prints a note here
+        alarmed = False
+        for step in range(0, 48, 8):
+            buf = ep.loan()  # float32 [B, h, A] view onto shared memory
+            np.copyto(buf, policy.sample(obs))  # or torch.from_numpy(buf).copy_(t)
+            v = ep.check(buf)
+            if v.alarm:
+                alarmed = True  # hand over to a human / a safe stop
+                break
+            obs += 0.01
+        ep.end(success=None if alarmed else task_succeeded())
+    mon.close()
 
 
 def main() -> None:
     args = argparse.ArgumentParser()
     args.add_argument("--cargo-toml", required=True, type=Path)
-    args.add_argument("--sentineld", default=os.environ.get("SENTINELD_BIN"))
+    args.add_argument("--sentineld", default=None,
+                      help="daemon to test against (default: the wheel's own sentineld, on PATH)")
     opts = args.parse_args()
 
     where = Path(sentinel.__file__).resolve()
@@ -99,10 +161,37 @@ def main() -> None:
         f"offline STAC (mmd, kl_fwd, kl_rev) {tuple(round(v, 6) for v in got[:3])} = NumPy's",
     )
 
-    if not opts.sentineld:
-        sys.exit("wheel smoke test FAILED: no sentineld binary (--sentineld or SENTINELD_BIN)")
+    # The wheel's programs: installed by pip into the venv's bin, which is on PATH.
+    bin_dir = Path(sys.prefix) / "bin"
+    check(shutil.which("cargo") is None, "no cargo on PATH")
+    programs = {}
+    for name in ("sentineld", "sentinel"):
+        found = shutil.which(name)
+        check(found is not None and Path(found).parent == bin_dir, f"`{name}` is the wheel's, on PATH ({found})")
+        programs[name] = found
+        out = run([found, "--version"]).strip()
+        check(out == f"{name} {sentinel.__version__}", f"`{name} --version` prints {out!r}")
+    sentineld = opts.sentineld or programs["sentineld"]
+
     with tempfile.TemporaryDirectory() as tmp:
-        proc, prefix = start_daemon(opts.sentineld, Path(tmp))
+        tmp = Path(tmp)
+        # Nothing but the built-in default: an empty working folder, no config file, --prefix.
+        bare = tmp / "bare"
+        bare.mkdir()
+        prefix = unique_prefix("bare")
+        log = tmp / "bare.log"
+        with open(log, "wb") as out:
+            proc = subprocess.Popen([sentineld, "--prefix", prefix], cwd=bare, stdout=subprocess.DEVNULL, stderr=out)
+        try:
+            wait_up(proc, prefix, log)
+            status = run([programs["sentinel"], "status", "--prefix", prefix])
+            check(sentinel.__version__ in status, "the wheel's sentineld starts from its built-in default; `sentinel status` reads it")
+            readme_snippet(prefix, seed=0)
+            check(True, "the README's snippet runs against the built-in-default daemon")
+        finally:
+            stop(proc)
+
+        proc, prefix = start_daemon(sentineld, tmp)
         try:
             with sentinel.connect(prefix, timeout_s=10.0) as mon:
                 check(mon.status_detail().version == sentinel.__version__, "the daemon's version is the wheel's")
@@ -119,9 +208,29 @@ def main() -> None:
                         f"an asynchronous check: the daemon's MMD {second.values['stac_mmd']:.6g} = the offline API's",
                     )
                     ep.end(success=None)
+            runs = 4
+            for seed in range(runs):
+                readme_snippet(prefix, seed=seed + 1)
+            check(True, f"the README's snippet, {runs} successful episodes recorded by the wheel's daemon")
         finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=10)
+            stop(proc)
+        rec = tmp / "rec" / "pusht"
+        episodes = sorted(p for p in rec.iterdir() if p.is_dir() and ".partial-" not in p.name) if rec.exists() else []
+        check(len(episodes) == runs, f"{len(episodes)} recorded pusht episodes")
+        # delta 0.25: the conformal rank ceil((M+1)(1-delta)) = 4 of M = 4 is finite.
+        out = run([programs["sentinel"], "calibrate", *map(str, episodes), "--task", "pusht", "--delta", "0.25",
+                   "--out", str(tmp / "cal" / "pusht.toml")])
+        text = (tmp / "cal" / "pusht.toml").read_text() if (tmp / "cal" / "pusht.toml").exists() else ""
+        check(f"on {runs} successful episodes" in out and 'task = "pusht"' in text,
+              "the wheel's `sentinel calibrate` calibrates on the recordings")
+        # A PNG plot rasterises its text: the wheel's CLI finds the system fonts (fontconfig
+        # loaded at run time, freetype compiled in).
+        plots = tmp / "plots"
+        run([programs["sentinel"], "evaluate", "--calibration", str(tmp / "cal" / "pusht.toml"), *map(str, episodes),
+             "--plots", str(plots), "--plot-format", "png"])
+        pngs = sorted(plots.glob("*.png"))
+        check(bool(pngs) and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs),
+              f"the wheel's `sentinel evaluate --plots` draws {len(pngs)} PNG plots")
     print(f"wheel smoke test passed: sentinel-robot-monitor {sentinel.__version__}")
 
 

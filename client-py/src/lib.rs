@@ -34,5 +34,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_DETECTORS", sentinel_client::wire::MAX_DETECTORS)?;
     m.add("DETECTOR_NAMES", sentinel_client::wire::detector::FIXED_NAMES.to_vec())?;
     m.add("SCALAR_BASE", sentinel_client::wire::detector::SCALAR_BASE)?;
+    // The built-in task presets' names (the ones `task_preset` knows), for error messages.
+    m.add("TASK_PRESETS", sentinel_core::task::PRESETS.map(|p| p.0).to_vec())?;
     Ok(())
 }

@@ -99,8 +99,19 @@ def test_wrong_frames_are_refused(episode):
 
 def test_bad_episode_arguments_are_refused(daemon):
     with daemon.connect() as mon:
-        with pytest.raises(sentinel.InvalidInput, match="no built-in preset; pass h, k, batch, action_dim"):
+        with pytest.raises(sentinel.InvalidInput) as refused:
             mon.episode("unknown-task")
+        assert str(refused.value) == (
+            "task 'unknown-task' has no built-in preset (the presets: pusht, close_box, push_chair); "
+            "pass h, k, batch, action_dim"
+        )
+        # A mistyped preset: the presets listed, the closest one suggested.
+        with pytest.raises(sentinel.InvalidInput) as refused:
+            mon.episode("push_t", batch=8)
+        assert str(refused.value) == (
+            "task 'push_t' has no built-in preset (the presets: pusht, close_box, push_chair; "
+            "did you mean 'pusht'?); pass h, k, action_dim"
+        )
         with pytest.raises(sentinel.InvalidInput, match="0 < k < h"):
             mon.episode("t", h=4, k=4, batch=8, action_dim=2)
         with pytest.raises(sentinel.InvalidInput, match="batch is 100000, the daemon accepts at most 1024"):

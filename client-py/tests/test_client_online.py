@@ -36,7 +36,7 @@ def test_full_episode_verdicts_equal_numpy_and_the_recording_rescored(daemon):
     with daemon.connect() as mon:
         with mon.episode("pytest", h=H, k=K, batch=B, action_dim=A, description="stack the cubes",
                          time_limit_s=30.0, rate_hz=10.0, scalars=["entropy"]) as ep:
-            assert ep.shape == (B, H, A) and ep.k == K and ep.uncalibrated
+            assert ep.shape == (B, H, A) and ep.k == K and ep.uncalibrated and ep.task == "pytest"
             verdicts = []
             for i in range(q):
                 buf = ep.loan(executed=True)

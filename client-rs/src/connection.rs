@@ -27,8 +27,12 @@ type VlmClient = Client<Ipc, ControlRequest, (), [u8], ()>;
 
 /// How long one blocking wait sleeps before re-checking the response and the daemon's life.
 const WAIT_SLICE: Duration = Duration::from_millis(20);
-/// How often a long wait checks that the daemon's node is still alive.
+/// How often a long wait checks that the daemon's node is still alive (plus a jitter of up
+/// to [`LIVENESS_JITTER`], so clients that wait together do not look together). A look is a
+/// few system calls on the daemon's own monitor files, whatever the number of other nodes.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
+/// Largest extra delay of a liveness look (see [`LIVENESS_PERIOD`]).
+const LIVENESS_JITTER: Duration = Duration::from_millis(50);
 
 /// How a bounded wait for an answer ended.
 pub(crate) enum Waited<T> {
@@ -95,6 +99,68 @@ pub(crate) struct Connection {
     pub(crate) daemon_node_id: u128,
     pub(crate) daemon_pid: u32,
     pub(crate) limits: DaemonLimits,
+    /// The monitor of the daemon's node (its iceoryx2 monitoring token), made at HELLO.
+    daemon_monitor: Option<NodeMonitor>,
+}
+
+/// The iceoryx2 monitoring concept of the client's service flavour.
+type Monitoring = <Ipc as iceoryx2::service::Service>::Monitoring;
+/// A monitor of one node: its state from the node's own token files, in O(1).
+type NodeMonitor = <Monitoring as iceoryx2_cal::monitoring::Monitoring>::Monitor;
+
+/// What a look at one node's monitor found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum NodeLife {
+    /// The node's process holds its token.
+    Alive,
+    /// The token is there and nobody holds it: the process died without cleaning up.
+    Dead,
+    /// No token: the node was removed (a clean exit, or its stale resources were cleaned).
+    Gone,
+    /// The state cannot be told now (permissions, an interrupt, a token being made or cleaned).
+    Unknown,
+}
+
+/// The monitor of node `node_id` in the domain of `config`: the same token files that
+/// `Node::list` inspects for this node, without listing (or reading the details of) any
+/// other node. `None` when iceoryx2 cannot name the files.
+pub(crate) fn node_monitor(config: &Config, node_id: u128) -> Option<NodeMonitor> {
+    use iceoryx2_cal::monitoring::MonitoringBuilder;
+    use iceoryx2_cal::named_concept::{NamedConceptBuilder, NamedConceptConfiguration, NamedConceptMgmt};
+    // As iceoryx2's `node_monitoring_config` and `UniqueNodeId::as_file_name` (crate-private).
+    let monitoring = <Monitoring as NamedConceptMgmt>::Configuration::default()
+        .prefix(&config.global.prefix)
+        .suffix(&config.global.node.monitor_suffix)
+        .path_hint(&config.global.node_dir());
+    let name = FileName::new(node_id.to_string().as_bytes()).ok()?;
+    <Monitoring as iceoryx2_cal::monitoring::Monitoring>::Builder::new(&name).config(&monitoring).monitor().ok()
+}
+
+/// The life of the node `monitor` watches.
+pub(crate) fn node_life(monitor: &NodeMonitor) -> NodeLife {
+    use iceoryx2_cal::monitoring::{MonitoringMonitor, State};
+    match monitor.state() {
+        Ok(State::Alive) => NodeLife::Alive,
+        Ok(State::Dead) => NodeLife::Dead,
+        Ok(State::DoesNotExist) => NodeLife::Gone,
+        Err(_) => NodeLife::Unknown,
+    }
+}
+
+/// A pseudo-random duration in `[0, span)` drawn from this node's id and `salt`: spreads the
+/// resends, liveness looks and connect retries of clients that started together, without a
+/// random-number dependency.
+pub(crate) fn jitter(node_id: u128, salt: u64, span: Duration) -> Duration {
+    let span_us = span.as_micros() as u64;
+    if span_us == 0 {
+        return Duration::ZERO;
+    }
+    // splitmix64 of the id's halves and the salt.
+    let mut z = (node_id as u64) ^ ((node_id >> 64) as u64).rotate_left(17) ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    Duration::from_micros(z % span_us)
 }
 
 /// The environment variable naming the runtime directory of a sentineld with a private
@@ -110,6 +176,24 @@ fn private_domain() -> bool {
 /// `iceoryx2.toml` the daemon wrote there; without, iceoryx2's own (its config files, else its
 /// defaults).
 pub(crate) fn iceoryx2_config() -> Result<Config, ClientError> {
+    domain_config().map(without_dead_node_scans)
+}
+
+/// `config` without iceoryx2's scans for dead nodes at node creation, node destruction and
+/// service open. Each scan reads and parses the details file of every node of the domain (or
+/// of the service: every client of the daemon's services), so with N clients starting or
+/// exiting together they cost O(N) each, O(N^2) in all: the join burst and end storm of issue
+/// 21. Dead nodes are still cleaned: by the daemon's liveness thread (within `liveness_ms`) and
+/// at its start, and by a client that finds the daemon itself dead.
+fn without_dead_node_scans(mut config: Config) -> Config {
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
+    config
+}
+
+/// [`iceoryx2_config`] as the domain gives it.
+fn domain_config() -> Result<Config, ClientError> {
     let Some(dir) = std::env::var_os(RUNTIME_DIR_ENV).filter(|v| !v.is_empty()) else {
         return Ok(quiet_global_config().clone());
     };
@@ -193,6 +277,17 @@ impl Connection {
     pub(crate) fn open(options: ConnectOptions) -> Result<Connection, ClientError> {
         let names = ServiceNames::new(&options.prefix).map_err(|e| ClientError::InvalidInput(e.to_string()))?;
         let deadline = Instant::now() + options.timeout;
+        // Retries of the steps below are spread by a per-process jitter (no node id yet).
+        let seed = u128::from(std::process::id()) << 64
+            | u128::from(
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos()),
+            );
+        let mut tries = 0u64;
+        let mut pause = |base_ms: u64| {
+            tries += 1;
+            let base = Duration::from_millis(base_ms);
+            std::thread::sleep(base + jitter(seed, tries, base));
+        };
         let node_name = NodeName::new("sentinel-client").map_err(ClientError::ipc("node name"))?;
         let node = loop {
             let created = iceoryx2_config().and_then(|config| {
@@ -208,9 +303,7 @@ impl Connection {
                 // A private domain whose daemon has not written its file yet, or is leaving the
                 // domain the file names (a starting daemon moves to a fresh iceoryx2 prefix when
                 // its old one is unusable): read the file again until the timeout.
-                Err(_) if private_domain() && Instant::now() < deadline => {
-                    std::thread::sleep(Duration::from_millis(50))
-                }
+                Err(_) if private_domain() && Instant::now() < deadline => pause(50),
                 Err(e) => return Err(e),
             }
         };
@@ -232,7 +325,7 @@ impl Connection {
                             options.timeout
                         )));
                     }
-                    std::thread::sleep(Duration::from_millis(10));
+                    pause(10);
                 }
                 Err(RequestResponseOpenError::IncompatibleRequestOrResponseType) => {
                     return Err(ClientError::ProtocolMismatch(format!(
@@ -305,12 +398,14 @@ impl Connection {
             daemon_node_id: 0,
             daemon_pid: 0,
             limits: DaemonLimits { max_batch: 0, max_action_dim: 0, max_horizon: 0, max_scalars: 0 },
+            daemon_monitor: None,
         };
         let mut hello = conn.request(op::HELLO);
         hello.flags = control_flags::WANTS_WAKE;
         let answer = conn.control_round_trip(&hello)?;
         conn.daemon_node_id = answer.daemon_node_id();
         conn.daemon_pid = answer.daemon_pid;
+        conn.daemon_monitor = node_monitor(conn.node.config(), conn.daemon_node_id);
         conn.limits = DaemonLimits {
             max_batch: answer.max_batch,
             max_action_dim: answer.max_action_dim,
@@ -414,14 +509,21 @@ impl Connection {
     }
 
     /// Polls `receive` until it gives the answer, `until` passes, or the server lets go of
-    /// the request (`connected` false); checks the daemon's life every [`LIVENESS_PERIOD`].
+    /// the request (`connected` false); checks the daemon's life every [`LIVENESS_PERIOD`]
+    /// (jittered).
     fn wait_until<T>(
         &self,
         until: Instant,
         receive: impl Fn() -> Result<Option<T>, ClientError>,
         connected: impl Fn() -> bool,
     ) -> Result<Waited<T>, ClientError> {
-        let mut next_liveness = Instant::now() + LIVENESS_PERIOD;
+        let node_id = self.node.id().value();
+        let mut looks = 0u64;
+        let mut next_look = || {
+            looks += 1;
+            LIVENESS_PERIOD + jitter(node_id, looks, LIVENESS_JITTER)
+        };
+        let mut next_liveness = Instant::now() + next_look();
         loop {
             if let Some(response) = receive()? {
                 return Ok(Waited::Answer(response));
@@ -440,37 +542,35 @@ impl Connection {
             }
             if now >= next_liveness {
                 self.ensure_daemon_alive()?;
-                next_liveness = now + LIVENESS_PERIOD;
+                next_liveness = now + next_look();
             }
             let slice = (until - now).min(WAIT_SLICE);
             self.wake.timed_wait(|_| {}, slice).map_err(ClientError::ipc("waiting for a wake-up"))?;
         }
     }
 
-    /// `Unavailable` when the daemon's node is dead or gone (its stale resources are removed).
+    /// `Unavailable` when the daemon's node is dead or gone (a dead daemon's stale resources
+    /// are removed). Costs a look at the daemon's own monitor files (a few system calls),
+    /// whatever the number of other clients: no node is listed while the daemon lives.
     pub(crate) fn ensure_daemon_alive(&self) -> Result<(), ClientError> {
-        if self.daemon_node_id == 0 {
-            return Ok(());
-        }
-        let mut state = None;
-        let listed = Node::<Ipc>::list(self.node.config(), |s| {
-            if s.node_id().value() == self.daemon_node_id {
-                state = Some(s);
-                CallbackProgression::Stop
-            } else {
-                CallbackProgression::Continue
-            }
-        });
-        if listed.is_err() {
-            return Ok(()); // cannot tell; the timeout still bounds the wait
-        }
-        match state {
-            Some(NodeState::Alive(_)) | Some(NodeState::Inaccessible(_)) | Some(NodeState::Undefined(_)) => Ok(()),
-            Some(NodeState::Dead(view)) => {
-                let _ = view.try_remove_stale_resources();
+        let Some(monitor) = &self.daemon_monitor else {
+            return Ok(()); // before HELLO, or iceoryx2 cannot name the files: the timeout bounds waits
+        };
+        match node_life(monitor) {
+            NodeLife::Alive | NodeLife::Unknown => Ok(()),
+            NodeLife::Dead => {
+                // Rare (once per daemon death): the one listing that gives the node's view.
+                let id = self.daemon_node_id;
+                let _ = Node::<Ipc>::list(self.node.config(), |s| match s {
+                    NodeState::Dead(view) if iceoryx2::node::NodeView::id(&view).value() == id => {
+                        let _ = view.try_remove_stale_resources();
+                        CallbackProgression::Stop
+                    }
+                    _ => CallbackProgression::Continue,
+                });
                 Err(ClientError::Unavailable(format!("sentineld (pid {}) died", self.daemon_pid)))
             }
-            None => Err(ClientError::Unavailable(format!("sentineld (pid {}) is gone", self.daemon_pid))),
+            NodeLife::Gone => Err(ClientError::Unavailable(format!("sentineld (pid {}) is gone", self.daemon_pid))),
         }
     }
 
@@ -553,4 +653,35 @@ pub(crate) fn check_control_answer(answer: ControlResponse) -> Result<ControlRes
         )));
     }
     Ok(answer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jitter_stays_in_its_span_and_spreads() {
+        let span = Duration::from_millis(50);
+        let draws: Vec<Duration> = (0..64).map(|salt| jitter(0x1234_5678_9abc_def0_u128 << 7, salt, span)).collect();
+        assert!(draws.iter().all(|d| *d < span), "{draws:?}");
+        let distinct: std::collections::BTreeSet<_> = draws.iter().collect();
+        assert!(distinct.len() > 32, "64 draws, {} distinct", distinct.len());
+        assert_eq!(jitter(1, 1, Duration::ZERO), Duration::ZERO);
+    }
+
+    #[test]
+    fn a_node_monitor_sees_its_node_alive_then_gone() {
+        let config = iceoryx2_config().unwrap();
+        let node = NodeBuilder::new().config(&config).create::<Ipc>().unwrap();
+        let monitor = node_monitor(&config, node.id().value()).expect("the monitor files can be named");
+        assert_eq!(node_life(&monitor), NodeLife::Alive);
+        // Agrees with iceoryx2's own listing.
+        let listed = Node::<Ipc>::state_of(&config, *node.id()).unwrap();
+        assert!(matches!(listed, Some(NodeState::Alive(_))), "{listed:?}");
+        drop(node);
+        assert_eq!(node_life(&monitor), NodeLife::Gone);
+        // An id no node has.
+        let nobody = node_monitor(&config, 12_345).unwrap();
+        assert_eq!(node_life(&nobody), NodeLife::Gone);
+    }
 }

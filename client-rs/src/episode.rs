@@ -74,6 +74,12 @@ impl EpisodeSpec {
         if self.description.len() > DESCRIPTION_LEN {
             return bad(format!("description is {} bytes, at most {DESCRIPTION_LEN}", self.description.len()));
         }
+        // A NUL would cut the text on the wire (the daemon refuses it too, naming the field).
+        for (field, text, lines) in [("task", &self.task, false), ("description", &self.description, true)] {
+            if let Some(c) = text.chars().find(|&c| c.is_control() && !(lines && matches!(c, '\t' | '\n'))) {
+                return bad(format!("{field} holds the control character U+{:04X}", c as u32));
+            }
+        }
         let names = self.scalars.join(",");
         if names.len() > SCALAR_NAMES_LEN {
             return bad(format!(

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use sentinel_core::wire::{ControlRequest, ControlResponse, ServiceNames, op};
 
 use crate::ClientError;
@@ -75,6 +76,18 @@ trait StatusAnswer: core::fmt::Debug + IceoryxSend {
     ) -> Result<Option<T>, ClientError>;
 }
 
+/// Why the status service of `prefix` cannot be opened, in words: no daemon (the usual case,
+/// without iceoryx2's variant name), or what else iceoryx2 reports.
+fn unavailable_reason(prefix: &str, e: RequestResponseOpenError) -> String {
+    match e {
+        // A service still being created is no daemon serving yet either.
+        RequestResponseOpenError::DoesNotExist | RequestResponseOpenError::HangsInCreation => {
+            format!("no sentineld serves prefix {prefix:?}")
+        }
+        other => format!("cannot open the status service of prefix {prefix:?} (iceoryx2: {other})"),
+    }
+}
+
 /// Implements [`StatusAnswer`] for an answer type.
 macro_rules! impl_status_answer {
     ($res:ty) => {
@@ -84,10 +97,11 @@ macro_rules! impl_status_answer {
                 service: &ServiceName,
                 prefix: &str,
             ) -> Result<Client<Ipc, ControlRequest, (), Self, ()>, ClientError> {
-                let service =
-                    node.service_builder(service).request_response::<ControlRequest, $res>().open().map_err(|e| {
-                        ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?} ({e:?})"))
-                    })?;
+                let service = node
+                    .service_builder(service)
+                    .request_response::<ControlRequest, $res>()
+                    .open()
+                    .map_err(|e| ClientError::Unavailable(unavailable_reason(prefix, e)))?;
                 if service.dynamic_config().number_of_servers() == 0 {
                     return Err(ClientError::Unavailable(format!("no sentineld serves prefix {prefix:?}")));
                 }

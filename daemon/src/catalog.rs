@@ -1,7 +1,8 @@
 //! Per-task settings and calibration thresholds, as the daemon applies them to new episodes.
 //!
-//! Task settings come from `[tasks] dir` (`<task>.toml`), then the built-in presets, then
-//! the STAC defaults. Calibration files (`sentinel calibrate`) are read from
+//! Task settings come from `[tasks] dir` (`<task>.toml`, when configured: it adds tasks and
+//! overrides presets), then the built-in presets (embedded in the binary, so they never depend
+//! on the working directory), then the STAC defaults. Calibration files (`sentinel calibrate`) are read from
 //! `[tasks] calibration_dir`; a task with one uses the STAC settings the thresholds were
 //! computed with. The folder is re-read when a file changes (or on SIGHUP); episodes already
 //! open keep the thresholds they began with, so one episode is judged by one calibration.

@@ -44,6 +44,11 @@ pub struct ServiceConfig {
     /// The private iceoryx2 domain's directory ("": `$SENTINEL_RUNTIME_DIR`, else iceoryx2's
     /// own domain); see [`crate::runtime`].
     pub runtime_dir: PathBuf,
+    /// Scheduling niceness the daemon gives itself at start (-20..=19; lower runs first), so
+    /// that it keeps the CPU it needs when many client processes exit or start at once. A
+    /// value below the current one needs `CAP_SYS_NICE` or `RLIMIT_NICE` (systemd: `Nice=`);
+    /// without, the daemon logs once and runs at the niceness it has.
+    pub nice: i32,
 }
 
 impl Default for ServiceConfig {
@@ -58,6 +63,7 @@ impl Default for ServiceConfig {
             idle_timeout_s: 600.0,
             held_requests_per_client: 8,
             runtime_dir: PathBuf::new(),
+            nice: -5,
         }
     }
 }
@@ -106,7 +112,8 @@ impl Default for LimitsConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TasksConfig {
-    /// Task settings folder ("" none).
+    /// Folder of task settings files (`<task>.toml`) that add tasks or override the built-in
+    /// presets, which are embedded in the binary ("" none: the default; the presets alone).
     pub dir: PathBuf,
     /// Calibration folder ("" none).
     pub calibration_dir: PathBuf,
@@ -116,7 +123,7 @@ pub struct TasksConfig {
 
 impl Default for TasksConfig {
     fn default() -> Self {
-        TasksConfig { dir: "config/tasks".into(), calibration_dir: "calibration".into(), reload_poll_s: 2.0 }
+        TasksConfig { dir: PathBuf::new(), calibration_dir: "calibration".into(), reload_poll_s: 2.0 }
     }
 }
 
@@ -264,6 +271,27 @@ impl Default for ComputeConfig {
     }
 }
 
+/// `[events]`: the observation stream `<prefix>/events` (`docs/observe.md`, `docs/wire.md`).
+/// The publisher never blocks: a full subscriber buffer loses its oldest event.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EventsConfig {
+    /// Whether the daemon publishes events at all.
+    pub enabled: bool,
+    /// Most subscribers at once (a further one is refused by iceoryx2 when it connects).
+    pub max_subscribers: usize,
+    /// Events each subscriber's queue holds before the oldest is overwritten.
+    pub buffer: usize,
+    /// Recent events a subscriber receives when it connects.
+    pub history: usize,
+}
+
+impl Default for EventsConfig {
+    fn default() -> Self {
+        EventsConfig { enabled: true, max_subscribers: 8, buffer: 256, history: 64 }
+    }
+}
+
 /// `[log]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -300,6 +328,8 @@ pub struct DaemonConfig {
     pub metrics: MetricsConfig,
     /// `[compute]`.
     pub compute: ComputeConfig,
+    /// `[events]`.
+    pub events: EventsConfig,
 }
 
 impl DaemonConfig {
@@ -362,6 +392,9 @@ impl DaemonConfig {
         if !s.runtime_dir.as_os_str().is_empty() && !s.runtime_dir.is_absolute() {
             return invalid("service.runtime_dir", format!("must be an absolute path, got {:?}", s.runtime_dir));
         }
+        if !(-20..=19).contains(&s.nice) {
+            return invalid("service.nice", format!("must be -20..=19, got {}", s.nice));
+        }
         if !(1..=256).contains(&self.compute.threads) {
             return invalid("compute.threads", format!("must be 1..=256, got {}", self.compute.threads));
         }
@@ -411,6 +444,12 @@ impl DaemonConfig {
         if !(r.max_age_s.is_finite() && r.max_age_s >= 0.0) {
             return invalid("recording.max_age_s", format!("must be finite and >= 0, got {}", r.max_age_s));
         }
+        if !r.dir.as_os_str().is_empty()
+            && let Ok(meta) = std::fs::metadata(&r.dir)
+            && !meta.is_dir()
+        {
+            return invalid("recording.dir", format!("{} exists and is not a directory", r.dir.display()));
+        }
         if self.recording.queue == 0 {
             return invalid("recording.queue", "must be at least 1".into());
         }
@@ -445,6 +484,16 @@ impl DaemonConfig {
         }
         if !(1..=100_000).contains(&m.max_tasks) {
             return invalid("metrics.max_tasks", format!("must be 1..=100000, got {}", m.max_tasks));
+        }
+        let e = &self.events;
+        for (key, value, range) in [
+            ("events.max_subscribers", e.max_subscribers, 1..=64),
+            ("events.buffer", e.buffer, 1..=65536),
+            ("events.history", e.history, 0..=65536),
+        ] {
+            if !range.contains(&value) {
+                return invalid(key, format!("must be {}..={}, got {value}", range.start(), range.end()));
+            }
         }
         if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.filter) {
             return invalid("log.filter", format!("is not a tracing filter: {e}"));
@@ -576,7 +625,8 @@ mod tests {
         std::fs::write(&path, "[recording]\ndir = \"\"\n").unwrap();
         let c = DaemonConfig::load(&path).unwrap();
         let default = DaemonConfig::default();
-        assert_eq!(default.tasks.dir, Path::new("config/tasks"));
+        // No task folder by default: the built-in presets need none, wherever the daemon runs.
+        assert_eq!(default.tasks.dir, Path::new(""));
         assert_eq!(c.tasks.dir, default.tasks.dir);
         assert_eq!(c.tasks.calibration_dir, default.tasks.calibration_dir);
         assert_eq!(c.recording.dir, Path::new(""));

@@ -6,6 +6,7 @@
 //! - [`ports`] creates the iceoryx2 services;
 //! - [`server`] runs the event loop and handles requests;
 //! - [`episode_state`] holds the per-episode scoring state;
+//! - [`events`] publishes the observation stream `<prefix>/events` (`[events]`);
 //! - [`episode_record`] is what an open episode has counted (alarms, metric handles);
 //! - [`refusal`] is why a request was refused (a wire error code and a message);
 //! - [`admission`] refuses episodes over the memory and compute budgets;
@@ -29,6 +30,7 @@ pub mod compute_stats;
 pub mod config;
 pub mod episode_record;
 pub mod episode_state;
+pub mod events;
 pub mod fds;
 pub mod liveness;
 pub mod metrics;

@@ -1,6 +1,12 @@
-//! The liveness watcher: a thread that lists iceoryx2 nodes, removes the stale resources of
-//! dead ones, and reports which node ids are alive, so the event loop can finalise the
-//! episodes of clients that died (SIGKILL) without listing nodes on the check path.
+//! The liveness watcher: a thread that looks at every iceoryx2 node's monitor, removes the
+//! stale resources of dead ones, and reports which node ids are alive, so the event loop can
+//! finalise the episodes of clients that died (SIGKILL) without listing nodes on the check path.
+//!
+//! Cost of one period: one read of the node directory's names and, per node, a look at its
+//! monitoring token (a handful of `stat`/`open`/`fcntl(F_GETLK)` calls); no node's details
+//! file is read or parsed. iceoryx2's `Node::list`, which also reads and parses every node's
+//! details (TOML), runs only when a node was found dead (to remove its stale resources), at
+//! most once per [`CLEAN_EVERY`] for the same dead nodes.
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -11,6 +17,29 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::node::{NodeListFailure, NodeView};
 use iceoryx2::prelude::*;
+use iceoryx2_cal::monitoring::{MonitoringBuilder, MonitoringMonitor, State};
+use iceoryx2_cal::named_concept::{NamedConceptBuilder, NamedConceptConfiguration, NamedConceptMgmt};
+
+/// The iceoryx2 monitoring concept of the daemon's service flavour.
+type Monitoring = <ipc::Service as iceoryx2::service::Service>::Monitoring;
+/// The configuration of the node monitors (their directory, prefix and suffix).
+type MonitoringConfig = <Monitoring as NamedConceptMgmt>::Configuration;
+
+/// Gives the heap's free memory back to the system (glibc `malloc_trim(0)`, every arena):
+/// called when clients have left, so that the memory of their ended episodes (STAC
+/// workspaces, recording buffers, freed by then) does not stay in the daemon's RSS after a
+/// burst. Off the check path (the liveness thread); the check path allocates nothing, so the
+/// arena locks it takes for a few milliseconds delay no check.
+pub fn give_memory_back() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks and releases the allocator's own free memory.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Shortest time between two full listings (`Node::list`) that clean the same dead nodes.
+pub const CLEAN_EVERY: Duration = Duration::from_secs(10);
 
 /// One listing of the nodes.
 #[derive(Debug)]
@@ -86,45 +115,103 @@ fn refill(reserve: &mut Vec<std::fs::File>) {
     }
 }
 
-fn list_nodes(config: &Config, started: Instant) -> Result<LivenessReport, NodeListFailure> {
-    let mut alive = HashSet::new();
-    Node::<ipc::Service>::list(config, |state| {
+/// The node monitors' configuration in the domain of `config` (as iceoryx2's crate-private
+/// `node_monitoring_config`).
+fn monitoring_config(config: &Config) -> MonitoringConfig {
+    MonitoringConfig::default()
+        .prefix(&config.global.prefix)
+        .suffix(&config.global.node.monitor_suffix)
+        .path_hint(&config.global.node_dir())
+}
+
+/// What one look at the monitors found.
+struct Looked {
+    report: LivenessReport,
+    /// Ids of the nodes found dead.
+    dead: Vec<u128>,
+}
+
+/// Looks at the monitor of every node: alive (or not inspectable, which counts as alive),
+/// dead, or gone (a node removed between the directory read and the look).
+fn look(monitoring: &MonitoringConfig, started: Instant) -> Result<Looked, NodeListFailure> {
+    let names = <Monitoring as NamedConceptMgmt>::list_cfg(monitoring).map_err(|e| match e {
+        iceoryx2_cal::named_concept::NamedConceptListError::InsufficientPermissions => {
+            NodeListFailure::InsufficientPermissions
+        }
+        _ => NodeListFailure::InternalError,
+    })?;
+    let mut alive = HashSet::with_capacity(names.len());
+    let mut dead = Vec::new();
+    for name in names {
+        // Not a node's token: skipped, as `Node::list` does.
+        let Some(id) = core::str::from_utf8(name.as_bytes()).ok().and_then(|n| n.parse::<u128>().ok()) else {
+            continue;
+        };
+        let state = <Monitoring as iceoryx2_cal::monitoring::Monitoring>::Builder::new(&name)
+            .config(monitoring)
+            .monitor()
+            .map_err(|_| NodeListFailure::InternalError)
+            .and_then(|m| m.state().map_err(|_| NodeListFailure::InternalError));
         match state {
-            NodeState::Alive(view) => {
-                alive.insert(view.id().value());
+            Ok(State::Alive) | Err(_) => {
+                alive.insert(id);
             }
-            NodeState::Inaccessible(id) | NodeState::Undefined(id) => {
-                alive.insert(id.value());
-            }
-            NodeState::Dead(view) => {
-                tracing::info!(node = %view.id(), "removing resources of a dead node");
-                let _ = view.try_remove_stale_resources();
-            }
+            Ok(State::Dead) => dead.push(id),
+            Ok(State::DoesNotExist) => {}
+        }
+    }
+    Ok(Looked { report: LivenessReport { started, alive }, dead })
+}
+
+/// Removes the stale resources of the dead nodes (one full `Node::list`).
+fn clean(config: &Config) {
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            tracing::info!(node = %view.id(), "removing resources of a dead node");
+            let _ = view.try_remove_stale_resources();
         }
         CallbackProgression::Continue
-    })?;
-    Ok(LivenessReport { started, alive })
+    });
 }
 
 fn watch(config: Config, period: Duration, stop: Arc<AtomicBool>, sender: Sender<LivenessReport>) {
     let mut reserve = Vec::with_capacity(FD_RESERVE);
     refill(&mut reserve);
+    let monitoring = monitoring_config(&config);
     let mut failures = 0u64;
     let mut last_warning: Option<Instant> = None;
+    // The dead nodes the last cleaning was for, and when it ran.
+    let mut cleaned: Vec<u128> = Vec::new();
+    let mut last_clean: Option<Instant> = None;
+    // Nodes alive at the last look: fewer now means clients left (see give_memory_back).
+    let mut last_alive = 0usize;
     while !stop.load(Ordering::Relaxed) {
         let started = Instant::now();
-        let listed = match list_nodes(&config, started) {
-            // Out of descriptors, most likely: list again with the reserve's given back.
+        let looked = match look(&monitoring, started) {
+            // Out of descriptors, most likely: look again with the reserve's given back.
             Err(_) if !reserve.is_empty() => {
                 reserve.clear();
-                let again = list_nodes(&config, started);
+                let again = look(&monitoring, started);
                 refill(&mut reserve);
                 again
             }
             other => other,
         };
-        match listed {
-            Ok(report) => {
+        match looked {
+            Ok(Looked { report, mut dead }) => {
+                dead.sort_unstable();
+                // A dead node not cleaned before is cleaned now; the same ones again (their
+                // resources could not be removed yet) at most once per CLEAN_EVERY.
+                let new_dead = dead.iter().any(|id| cleaned.binary_search(id).is_err());
+                if !dead.is_empty() && (new_dead || last_clean.is_none_or(|t| t.elapsed() >= CLEAN_EVERY)) {
+                    clean(&config);
+                    last_clean = Some(Instant::now());
+                }
+                cleaned = dead;
+                if report.alive.len() < last_alive {
+                    give_memory_back();
+                }
+                last_alive = report.alive.len();
                 if failures > 0 {
                     tracing::info!(failures, "listing iceoryx2 nodes again");
                     failures = 0;

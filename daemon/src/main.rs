@@ -88,24 +88,54 @@ fn serve(mut config: DaemonConfig) -> anyhow::Result<()> {
     // modes, recordings) is ever writable by group or others, nor readable by others.
     // SAFETY: umask has no preconditions and cannot fail.
     unsafe { libc::umask(0o027) };
+    // Before any thread starts: Linux niceness is per thread, and threads inherit it.
+    apply_nice(config.service.nice);
     fit_clients_to_file_descriptors(&mut config)?;
     let signals = SignalFlags::install().context("installing signal handlers")?;
     run(config, signals)?;
     Ok(())
 }
 
-/// Warns when `tasks.dir` names no folder (its tasks then fall back to the built-in presets,
-/// silently otherwise), and tells where a missing `tasks.calibration_dir` is looked for.
+/// Gives the daemon the niceness `service.nice` asks for (see its doc): logs once, at start,
+/// what it got when it may not go that low.
+fn apply_nice(wanted: i32) {
+    // getpriority can return -1 as a value: errno tells the failure apart.
+    // SAFETY: errno is thread-local; getpriority has no memory preconditions.
+    let before = unsafe {
+        *libc::__errno_location() = 0;
+        libc::getpriority(libc::PRIO_PROCESS, 0)
+    };
+    if before == wanted {
+        return;
+    }
+    // SAFETY: setpriority on the calling thread (who = 0) has no memory preconditions.
+    let set = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, wanted) };
+    if set == 0 {
+        tracing::info!(nice = wanted, before, "scheduling niceness set (service.nice)");
+    } else {
+        let error = std::io::Error::last_os_error();
+        tracing::warn!(
+            nice = wanted,
+            running_at = before,
+            %error,
+            "service.nice not applied: lowering the niceness needs CAP_SYS_NICE or RLIMIT_NICE (systemd: Nice= in \
+             the unit; shell: ulimit -e / setcap cap_sys_nice); the daemon runs at its current niceness"
+        );
+    }
+}
+
+/// Warns when a configured `tasks.dir` names no folder (its tasks then fall back to the
+/// built-in presets, silently otherwise), and tells where a missing `tasks.calibration_dir` is
+/// looked for. The default `tasks.dir` is empty: the presets are embedded, nothing to warn about.
 fn warn_about_missing_folders(config: &DaemonConfig) {
     let cwd = std::env::current_dir().map(|d| d.display().to_string()).unwrap_or_default();
     let tasks = &config.tasks.dir;
     if !tasks.as_os_str().is_empty() && !tasks.is_dir() {
+        // A path from a --config file is already joined onto the file's folder.
+        let presets = sentinel_core::task::PRESETS.map(|p| p.0).join(", ");
         tracing::warn!(
             tasks_dir = %tasks.display(),
-            working_dir = %cwd,
-            "tasks.dir does not exist: every task uses the built-in presets (pusht, close_box, push_chair) or \
-             the STAC defaults; relative paths are relative to the config file's folder (without --config: \
-             to the working directory)"
+            "tasks.dir does not exist: tasks use the built-in presets ({presets}) or the STAC defaults"
         );
     }
     let calibrations = &config.tasks.calibration_dir;

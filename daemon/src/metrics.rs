@@ -414,19 +414,21 @@ struct WatchedVlm {
     ended: bool,
 }
 
-/// Why the endpoint could not start.
+/// Why the endpoint could not start. Each OS error is written once: in the message (`Bind`,
+/// whose `cause` is not a `source`), or as the source only (`Start`), since `sentineld` prints
+/// a message and its sources joined by `: `.
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsError {
     /// The address is taken or not this machine's.
-    #[error("metrics.listen {address}: cannot listen: {source}")]
+    #[error("metrics.listen {address}: cannot listen: {cause}")]
     Bind {
         /// The address.
         address: SocketAddr,
-        /// The cause.
-        source: std::io::Error,
+        /// The cause (in the message, not the source chain).
+        cause: std::io::Error,
     },
     /// The runtime or the thread.
-    #[error("metrics endpoint: {0}")]
+    #[error("metrics endpoint: cannot start its runtime or thread")]
     Start(#[from] std::io::Error),
 }
 
@@ -751,7 +753,7 @@ fn serve(
     registry: Arc<Registry>,
     refused: Counter,
 ) -> Result<Server, MetricsError> {
-    let listener = std::net::TcpListener::bind(address).map_err(|source| MetricsError::Bind { address, source })?;
+    let listener = std::net::TcpListener::bind(address).map_err(|cause| MetricsError::Bind { address, cause })?;
     listener.set_nonblocking(true)?;
     let bound = listener.local_addr()?;
     let runtime = tokio::runtime::Builder::new_current_thread().enable_io().enable_time().build()?;

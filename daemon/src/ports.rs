@@ -77,6 +77,15 @@ impl Ports {
             tracing::info!(dead, "removed stale resources of dead nodes");
         }
         let node = runtime.create_node("sentineld")?;
+        if runtime.dir().is_none() {
+            tracing::warn!(
+                root = %runtime.config().global.root_path(),
+                "iceoryx2's default domain, shared by every local user: any local user can block this daemon \
+                 (fill or corrupt its shared iceoryx2 files); to avoid it give the daemon a private domain: \
+                 service.runtime_dir (systemd: RuntimeDirectory=sentinel, runtime_dir = \"/run/sentinel\"; \
+                 clients: SENTINEL_RUNTIME_DIR), see docs/sentineld.md"
+            );
+        }
         tracing::info!(runtime_dir = ?runtime.dir(), iceoryx2_prefix = runtime.prefix(), "iceoryx2 domain");
         let s = &config.service;
         let clients = s.max_clients + 8;

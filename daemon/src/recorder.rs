@@ -779,9 +779,14 @@ fn finish_loop(receiver: Receiver<Finishing>, shared: Arc<Shared>, warn_above: u
         let now = Instant::now();
         let (ready, still): (Vec<Finishing>, Vec<Finishing>) = waiting.drain(..).partition(|j| !open || j.ready(now));
         waiting = still;
+        let finished = !ready.is_empty();
         for job in ready {
             saved += save(job, &shared) as usize;
             lock(&shared.stats).open_recordings -= 1;
+        }
+        // A burst of episodes saved, none waiting: their buffers are free, give them back.
+        if finished && waiting.is_empty() {
+            crate::liveness::give_memory_back();
         }
         if shared.max_age.is_some() && last_sweep.elapsed() >= AGE_SWEEP {
             last_sweep = Instant::now();

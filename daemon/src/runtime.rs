@@ -12,8 +12,13 @@
 //! The shared-memory files in `/dev/shm` cannot live in a private directory; they carry a
 //! random prefix of this domain (`sntl_<12 hex digits>_`), kept across restarts in
 //! `iceoryx2.toml`. iceoryx2 creates every one of them owner-only (0600) except the global
-//! management segment (`<prefix><type hash>_node.<version>.global_mgmt`, 0666 so that any
-//! user's nodes can use it): the daemon restricts it to 0600 right after creating its node.
+//! management segment (`<prefix><type hash>_node.<version>.global_mgmt`), which it makes 0666
+//! (with `fchmod`, which no umask restricts) so that any user's nodes can use it. So that it is
+//! never open to others, not even for a moment, the daemon creates that segment itself before
+//! its node, owner-only from the first instant (`O_CREAT | O_EXCL`, mode 0600) and initialised
+//! as iceoryx2 0.10 initialises it; iceoryx2 then opens it instead of creating it. After the
+//! node is created the daemon checks that iceoryx2 used exactly that file (else, an iceoryx2
+//! whose layout differs, it restricts the one iceoryx2 made to 0600 and warns).
 //! When a file of the prefix is owned by another user (planted before the daemon started), or
 //! the daemon's node cannot be created in the domain (a segment made unusable), the daemon
 //! moves to a fresh prefix instead of failing.
@@ -38,6 +43,12 @@ pub const CLIENT_CONFIG_FILE: &str = "iceoryx2.toml";
 pub const ICEORYX2_ROOT_DIR: &str = "iceoryx2";
 /// Where POSIX shared memory lives on Linux.
 const SHM_DIR: &str = "/dev/shm";
+/// The type name iceoryx2 0.10 hashes into its global management segment's name
+/// (`iceoryx2::node::global_management_segment::State`, `#[repr(C)] { node_counter: AtomicU32 }`).
+const GLOBAL_STATE_TYPE: &str = "iceoryx2::node::global_management_segment::State";
+/// iceoryx2's version as its segments store it (`PackageVersion::to_u64`: major << 32 |
+/// minor << 16 | patch), 0.10.0.
+const ICEORYX2_VERSION: u64 = 10 << 16;
 /// The start of every prefix the daemon picks.
 const PREFIX_START: &str = "sntl_";
 
@@ -202,6 +213,58 @@ fn abandon(root: &Path, prefix: &str) {
     tracing::info!(prefix, removed, root_reset, "abandoned iceoryx2 prefix cleaned up");
 }
 
+/// The file name in `/dev/shm` of the global management segment of `config`'s domain, as
+/// iceoryx2 0.10 names it: `<prefix><sha1 of the state type>_node.<major>_<minor>_<patch><global_mgmt_suffix>`.
+fn global_segment_name(config: &Config) -> String {
+    use iceoryx2_cal::hash::Hash;
+    let hash: String = iceoryx2_cal::hash::sha1::Sha1::new(GLOBAL_STATE_TYPE.as_bytes()).value().into();
+    let v = ICEORYX2_VERSION;
+    format!(
+        "{}{hash}_node.{}_{}_{}{}",
+        config.global.prefix,
+        v >> 32,
+        (v >> 16) & 0xffff,
+        v & 0xffff,
+        config.global.node.global_mgmt_suffix
+    )
+}
+
+/// Creates the global management segment of `config`'s domain owner-only (0600) from the
+/// first instant, initialised as iceoryx2 0.10 does (its version, then a node counter of 0),
+/// unless it already exists (a restart in the same prefix: then it is restricted to 0600).
+/// Returns its path.
+fn precreate_global_segment(config: &Config) -> Result<PathBuf, RuntimeError> {
+    let path = Path::new(SHM_DIR).join(global_segment_name(config));
+    let created = fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(&path);
+    match created {
+        Ok(mut file) => {
+            // `Data<State>`: version (u64), node_counter (u32), padding to 16 bytes.
+            let mut data = [0u8; 16];
+            data[..8].copy_from_slice(&ICEORYX2_VERSION.to_ne_bytes());
+            file.write_all(&data).and_then(|()| file.sync_all()).map_err(io_err(&path))?;
+            Ok(path)
+        }
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
+            let meta = fs::symlink_metadata(&path).map_err(io_err(&path))?;
+            if !meta.is_file() || meta.uid() != euid() {
+                return Err(RuntimeError::Unsafe {
+                    path,
+                    reason: format!("exists and is not a file of this daemon's user (uid {})", meta.uid()),
+                });
+            }
+            fs::set_permissions(&path, fs::Permissions::from_mode(0o600)).map_err(io_err(&path))?;
+            Ok(path)
+        }
+        Err(e) => Err(io_err(&path)(e)),
+    }
+}
+
 impl Runtime {
     /// The domain `service` asks for; creates and checks the runtime directory when there is
     /// one. The clients' `iceoryx2.toml` is written by [`Runtime::create_node`].
@@ -287,12 +350,18 @@ impl Runtime {
     /// unusable), the domain moves to a fresh prefix once.
     pub fn create_node(&mut self, name: &str) -> Result<Node<ipc::Service>, RuntimeError> {
         let node_name = NodeName::new(name).map_err(|e| RuntimeError::Iceoryx2(format!("node name: {e:?}")))?;
+        let private = self.dir.is_some();
         let build = |config: &Config| {
+            if private {
+                // Owner-only from its first instant (see the module's doc).
+                precreate_global_segment(config).map_err(|e| format!("{e}"))?;
+            }
             NodeBuilder::new()
                 .name(&node_name)
                 .config(config)
                 .signal_handling_mode(SignalHandlingMode::Disabled)
                 .create::<ipc::Service>()
+                .map_err(|e| format!("{e:?}"))
         };
         let node = match build(&self.config) {
             Ok(node) => node,
@@ -309,7 +378,7 @@ impl Runtime {
                     abandon(&dir.join(ICEORYX2_ROOT_DIR), &old);
                 }
                 self.set_prefix(&fresh)?;
-                build(&self.config).map_err(|e| RuntimeError::Iceoryx2(format!("creating the node: {e:?}")))?
+                build(&self.config).map_err(|e| RuntimeError::Iceoryx2(format!("creating the node: {e}")))?
             }
             Err(e) => {
                 // iceoryx2's own domain: name a root path another user took.
@@ -322,7 +391,7 @@ impl Runtime {
                     ),
                     _ => String::new(),
                 };
-                return Err(RuntimeError::Iceoryx2(format!("creating the node: {e:?}{hint}")));
+                return Err(RuntimeError::Iceoryx2(format!("creating the node: {e}{hint}")));
             }
         };
         if self.dir.is_some() {
@@ -333,11 +402,24 @@ impl Runtime {
         Ok(node)
     }
 
-    /// Makes the global management segment owner-only (iceoryx2 creates it 0666).
+    /// Checks that the global management segment iceoryx2 uses is the one the daemon made
+    /// owner-only before the node; any other (an iceoryx2 with another layout made its own,
+    /// 0666) is restricted to 0600 now, with a warning.
     fn seal_global_segment(&self) -> Result<(), RuntimeError> {
         let prefix = self.prefix();
+        let ours = global_segment_name(&self.config);
         let mut sealed = 0;
         for (path, meta) in shm_files(&prefix).into_iter().filter(|(p, _)| is_global_segment(p)) {
+            if path.file_name().is_some_and(|n| n == ours.as_str()) && meta.mode() & 0o077 == 0 {
+                sealed += 1;
+                continue;
+            }
+            tracing::warn!(
+                path = %path.display(),
+                mode = format!("{:o}", meta.mode() & 0o7777),
+                "iceoryx2 made its own global management segment (not the owner-only one made before the node): \
+                 restricting it to 0600 now"
+            );
             if meta.uid() != euid() {
                 return Err(RuntimeError::Unsafe {
                     path,
@@ -410,10 +492,72 @@ mod tests {
         let segments: Vec<_> = shm_files(&prefix).into_iter().filter(|(p, _)| is_global_segment(p)).collect();
         assert_eq!(segments.len(), 1, "{segments:?}");
         assert_eq!(segments[0].1.mode() & 0o777, 0o600);
+        // iceoryx2 opened the segment the daemon made owner-only before the node (never 0666).
+        assert_eq!(segments[0].0.file_name().unwrap().to_str().unwrap(), global_segment_name(runtime.config()));
+        assert!(!runtime.config().global.prefix.to_string().is_empty());
+        // A second node of the domain (a client's) works with that segment.
+        let client = NodeBuilder::new().config(runtime.config()).create::<ipc::Service>().unwrap();
+        assert_ne!(client.id(), node.id());
+        drop(client);
         assert!(node.config().global.root_path().to_string().starts_with(&tmp.path().display().to_string()));
         drop(node);
         for (path, _) in shm_files(&prefix) {
             let _ = fs::remove_file(path);
         }
+    }
+
+    /// The inotify events of `fd` (non-blocking) as (mask, name).
+    fn inotify_events(fd: i32) -> Vec<(u32, String)> {
+        let mut events = Vec::new();
+        let mut buf = vec![0u8; 1 << 16];
+        loop {
+            // SAFETY: reading into a buffer we own, of its length.
+            let n = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
+            if n <= 0 {
+                return events;
+            }
+            let mut at = 0;
+            while at + 16 <= n as usize {
+                let word = |o: usize| u32::from_ne_bytes(buf[at + o..at + o + 4].try_into().unwrap());
+                let (mask, len) = (word(4), word(12) as usize);
+                let name = &buf[at + 16..at + 16 + len];
+                let end = name.iter().position(|&b| b == 0).unwrap_or(len);
+                events.push((mask, String::from_utf8_lossy(&name[..end]).into_owned()));
+                at += 16 + len;
+            }
+        }
+    }
+
+    #[test]
+    fn eight_fresh_domains_never_open_their_segment_to_others() {
+        // SAFETY: plain inotify calls on a descriptor this test owns.
+        let fd = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
+        assert!(fd >= 0, "inotify_init1: {}", io::Error::last_os_error());
+        let shm = std::ffi::CString::new(SHM_DIR).unwrap();
+        // SAFETY: as above; the path is a valid C string.
+        let wd = unsafe { libc::inotify_add_watch(fd, shm.as_ptr(), libc::IN_CREATE | libc::IN_ATTRIB) };
+        assert!(wd >= 0, "inotify_add_watch: {}", io::Error::last_os_error());
+        for _ in 0..8 {
+            let tmp = tempfile::tempdir().unwrap();
+            let mut service = crate::config::DaemonConfig::default().service;
+            service.runtime_dir = tmp.path().join("rt");
+            let mut runtime = Runtime::prepare(&service).unwrap();
+            let node = runtime.create_node("runtime-race").unwrap();
+            let segment = global_segment_name(runtime.config());
+            let mode = fs::metadata(Path::new(SHM_DIR).join(&segment)).unwrap().mode() & 0o777;
+            let mine: Vec<u32> =
+                inotify_events(fd).into_iter().filter(|(_, name)| *name == segment).map(|(m, _)| m).collect();
+            assert!(mine.iter().any(|m| m & libc::IN_CREATE != 0), "{segment} created: {mine:?}");
+            // A chmod (iceoryx2's 0666, then the daemon's 0600) would be an IN_ATTRIB event.
+            assert!(mine.iter().all(|m| m & libc::IN_ATTRIB == 0), "{segment} changed mode: {mine:x?}");
+            assert_eq!(mode, 0o600);
+            let prefix = runtime.prefix();
+            drop(node);
+            for (path, _) in shm_files(&prefix) {
+                let _ = fs::remove_file(path);
+            }
+        }
+        // SAFETY: closing the descriptor this test opened.
+        unsafe { libc::close(fd) };
     }
 }

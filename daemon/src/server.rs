@@ -100,6 +100,8 @@ pub struct Daemon {
     alarms: crate::alarm_counts::AlarmCounts,
     /// The Prometheus endpoint's handles (`[metrics]`; off: every call does nothing).
     metrics: crate::metrics::Metrics,
+    /// The observation stream `<prefix>/events` (`[events]`; off: every publish does nothing).
+    events: crate::events::EventPublisher,
 }
 
 /// Why the daemon could not start.
@@ -109,7 +111,7 @@ pub enum StartError {
     #[error(transparent)]
     Ports(#[from] crate::ports::PortsError),
     /// Threads.
-    #[error("cannot start a thread: {0}")]
+    #[error("cannot start a thread")]
     Thread(#[from] std::io::Error),
     /// WaitSet.
     #[error("iceoryx2 WaitSet: {0}")]
@@ -175,6 +177,7 @@ impl Daemon {
         // Built on the thread that serves checks, which becomes the pool's first member.
         let compute = crate::compute::ComputePool::new(config.compute.threads)?;
         let (ports, wake) = Ports::create(&config)?;
+        let events = crate::events::EventPublisher::create(&ports.node, ports.names(), &config.events);
         let recorder = match optional_dir(&config.recording.dir) {
             Some(_) => Some(Recorder::start(&config.recording, config.service.max_episodes)?),
             None => None,
@@ -195,6 +198,7 @@ impl Daemon {
             recording = ?optional_dir(&config.recording.dir),
             wake = ?config.service.wake,
             vlm = vlm.is_some(),
+            events = events.enabled(),
             "sentineld ready"
         );
         let (pending_checks, pending_control) = (ports.max_pending_checks, ports.max_pending_control);
@@ -227,6 +231,7 @@ impl Daemon {
             checks_abandoned: 0,
             alarms: crate::alarm_counts::AlarmCounts::default(),
             metrics,
+            events,
         };
         Ok((daemon, wake))
     }
@@ -369,6 +374,7 @@ impl Daemon {
             why,
             "episode finalised"
         );
+        crate::events::publish_end(&mut self.events, &episode, success, aborted, why);
         self.metrics.episode_finalised(id, episode.record.into_metrics(), success, aborted, why);
         let vlm = episode.vlm.take().map(|link| {
             link.episode.end();
@@ -422,9 +428,11 @@ impl Daemon {
             if forced || self.catalog.changed() {
                 let report = self.catalog.reload();
                 log_calibration_report(&report, forced);
+                crate::events::publish_reload(&mut self.events, &report, forced);
                 self.metrics.calibration_reloaded(forced, report.calibrated, report.rejected);
             }
         }
+        self.events.connect_new_subscribers();
         self.metrics.set_counts(self.clients.len(), self.episodes.len());
         self.metrics.housekeeping();
     }

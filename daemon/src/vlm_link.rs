@@ -62,6 +62,21 @@ pub struct VlmLinkEpisode {
     pub episode: Arc<VlmEpisodeMonitor>,
     combine: Combine,
     k: u64,
+    /// `answered_unix_ns` of the last answer published on the event stream.
+    announced_ns: std::cell::Cell<u64>,
+}
+
+/// A VLM answer not yet published on the event stream ([`VlmLinkEpisode::new_answer`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VlmAnswerNote {
+    /// The monitor's state after it (a [`sentinel_core::wire::vlm_status`] code).
+    pub state: u32,
+    /// Whether the VLM half of the alarm is raised.
+    pub alarm: bool,
+    /// Unix time in nanoseconds of the answer.
+    pub answered_unix_ns: u64,
+    /// The answer's text (its error when it has none).
+    pub text: String,
 }
 
 impl VlmHub {
@@ -102,7 +117,12 @@ impl VlmHub {
             references: self.references.get(task).cloned().unwrap_or_default(),
         };
         let episode = self.monitor.begin(info)?;
-        Ok(VlmLinkEpisode { episode: Arc::new(episode), combine: self.section.combine_of(task), k: k as u64 })
+        Ok(VlmLinkEpisode {
+            episode: Arc::new(episode),
+            combine: self.section.combine_of(task),
+            k: k as u64,
+            announced_ns: std::cell::Cell::new(0),
+        })
     }
 
     /// Remembers an ended episode so clients can still fetch its answers.
@@ -190,6 +210,28 @@ impl VlmLinkEpisode {
         } else {
             verdict.flags &= !verdict_flags::ALARM;
         }
+    }
+}
+
+impl VlmLinkEpisode {
+    /// The monitor's latest answer when it is newer than the last one this returned (for the
+    /// event stream). Copies the answer's text, so it allocates, but only once per answer: the
+    /// monitor answers a few times per episode at most, never once per check.
+    pub fn new_answer(&self) -> Option<VlmAnswerNote> {
+        let status = self.episode.status();
+        if status.answered_unix_ns == 0 || status.answered_unix_ns == self.announced_ns.get() {
+            return None;
+        }
+        self.announced_ns.set(status.answered_unix_ns);
+        let queries = self.episode.answers();
+        let answer = queries.last().and_then(|q| q.answers.last());
+        let text = answer.and_then(|a| a.text.clone().or_else(|| a.error.clone())).unwrap_or_default();
+        Some(VlmAnswerNote {
+            state: status.state.into(),
+            alarm: status.alarm,
+            answered_unix_ns: status.answered_unix_ns,
+            text,
+        })
     }
 }
 

@@ -116,3 +116,100 @@ fn a_missing_tasks_dir_is_resolved_against_the_config_file_and_warned_about() {
     assert!(warning.contains(&expected.display().to_string()), "names the resolved path: {warning}");
     assert!(status.success(), "{status}");
 }
+
+#[test]
+fn the_built_in_presets_need_no_task_folder_nor_working_directory() {
+    use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
+    use sentinel_core::wire::ErrorCode;
+    // A config file holding only the keys a user changes (no `[tasks] dir`), the daemon started
+    // outside the checkout: no warning about a task folder, and the presets still apply.
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = sentinel_launcher::DaemonConfig::new(common::unique_prefix("presets"));
+    config.service.tick_ms = Some(20);
+    config.tasks.calibration_dir = Some(PathBuf::new());
+    config.log.filter = Some("sentineld=info".into());
+    let mut daemon = sentinel_launcher::Launch::new(config, dir.path())
+        .binary(env!("CARGO_BIN_EXE_sentineld"))
+        .configure(|command| {
+            command.current_dir(std::env::temp_dir());
+        })
+        .spawn()
+        .expect("sentineld starts");
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(20),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .expect("connects");
+    let code = |r: Result<sentinel_client::Episode, sentinel_client::ClientError>| r.err().and_then(|e| e.code());
+    // pusht is h = 16, k = 8, |A| = 2 (the embedded preset): another shape is refused.
+    assert_eq!(code(monitor.begin(EpisodeSpec::new("pusht", 10, 5, 8, 2))), Some(ErrorCode::DimsMismatch));
+    monitor.begin(EpisodeSpec::new("pusht", 16, 8, 8, 2)).expect("the preset's shape is served").end(None).unwrap();
+    drop(monitor);
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.child.wait().unwrap().success());
+    let log = daemon.log();
+    assert!(log.contains("sentineld ready"), "{log}");
+    assert!(!log.contains("tasks.dir"), "nothing to warn about without a task folder: {log}");
+}
+
+#[test]
+fn a_task_folder_adds_tasks_and_overrides_presets() {
+    use sentinel_client::{ConnectOptions, EpisodeSpec, Monitor};
+    use sentinel_core::wire::ErrorCode;
+    let dir = tempfile::tempdir().unwrap();
+    let tasks = dir.path().join("tasks");
+    std::fs::create_dir(&tasks).unwrap();
+    let preset = sentinel_core::task::TaskConfig::preset("pusht").unwrap();
+    let mut changed = preset.clone();
+    (changed.h, changed.k) = (10, 5);
+    std::fs::write(tasks.join("pusht.toml"), changed.to_toml()).unwrap();
+    let mut added = preset;
+    (added.name, added.h, added.k, added.action_dim) = ("wipe".into(), 6, 3, 3);
+    std::fs::write(tasks.join("wipe.toml"), added.to_toml()).unwrap();
+    let mut config = sentinel_launcher::DaemonConfig::new(common::unique_prefix("taskdir"));
+    config.service.tick_ms = Some(20);
+    // Relative to the config file's folder (the launcher writes it into `dir`).
+    config.tasks.dir = Some("tasks".into());
+    config.tasks.calibration_dir = Some(PathBuf::new());
+    let daemon = sentinel_launcher::Launch::new(config, dir.path())
+        .binary(env!("CARGO_BIN_EXE_sentineld"))
+        .configure(|command| {
+            command.current_dir(std::env::temp_dir());
+        })
+        .spawn()
+        .expect("sentineld starts");
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(20),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .expect("connects");
+    let code = |r: Result<sentinel_client::Episode, sentinel_client::ClientError>| r.err().and_then(|e| e.code());
+    assert_eq!(code(monitor.begin(EpisodeSpec::new("pusht", 16, 8, 8, 2))), Some(ErrorCode::DimsMismatch));
+    monitor.begin(EpisodeSpec::new("pusht", 10, 5, 8, 2)).expect("the folder's pusht").end(None).unwrap();
+    assert_eq!(code(monitor.begin(EpisodeSpec::new("wipe", 6, 3, 8, 2))), Some(ErrorCode::DimsMismatch));
+    monitor.begin(EpisodeSpec::new("wipe", 6, 3, 8, 3)).expect("the folder's added task").end(None).unwrap();
+    // The other presets are still there.
+    assert_eq!(code(monitor.begin(EpisodeSpec::new("close_box", 10, 5, 8, 2))), Some(ErrorCode::DimsMismatch));
+    let log = daemon.log();
+    assert!(!log.contains("tasks.dir does not exist"), "{log}");
+}
+
+#[test]
+fn a_recording_dir_that_is_a_file_stops_the_start_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("not-a-folder");
+    std::fs::write(&file, "x").unwrap();
+    let path = dir.path().join("sentineld.toml");
+    std::fs::write(&path, format!("[recording]\ndir = {:?}\n", file.display().to_string())).unwrap();
+    let err = assert_one_clean_error(&sentineld_with(&path), "recording.dir", &path);
+    assert!(err.contains("is not a directory"), "{err}");
+}
+
+#[test]
+fn an_out_of_range_niceness_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sentineld.toml");
+    std::fs::write(&path, "[service]\nnice = 20\n").unwrap();
+    let err = assert_one_clean_error(&sentineld_with(&path), "service.nice", &path);
+    assert!(err.contains("-20..=19"), "{err}");
+}

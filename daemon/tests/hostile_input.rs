@@ -174,3 +174,54 @@ fn scalar_names_are_validated_like_task_names() {
         assert!(matches!(monitor.begin(spec), Err(ClientError::InvalidInput(_))), "{names:?}");
     }
 }
+
+#[test]
+fn a_nul_or_control_character_in_a_text_field_is_refused_not_truncated() {
+    let daemon = DaemonProcess::start_serving("nul-names", "");
+    let raw = RawClient::open(&daemon.prefix);
+    // Written byte for byte: encode_text would stop at nothing, the field is the attack.
+    let put = |field: &mut [u8], bytes: &[u8]| {
+        field.fill(0);
+        field[..bytes.len()].copy_from_slice(bytes);
+    };
+    let cases: [(&str, &[u8], &str); 6] = [
+        ("task", b"AUDITESC7\0/../../x", "task: a NUL byte at offset 9"),
+        ("task", b"tab\tname", "task: control character U+0009"),
+        ("task", b"bell\x07", "task: control character U+0007"),
+        ("scalar_names", b"loss\0,x", "scalar_names: a NUL byte"),
+        ("scalar_names", b"lo\x1bss", "scalar_names: control character U+001B"),
+        ("description", b"push\0hidden", "description: a NUL byte"),
+    ];
+    for (field, bytes, mentions) in cases {
+        let mut r = ControlRequest { scalar_count: 1, ..begin_request("nulnames", H, K, B, A) };
+        match field {
+            "task" => put(&mut r.task, bytes),
+            "scalar_names" => put(&mut r.scalar_names, bytes),
+            _ => put(&mut r.description, bytes),
+        }
+        refused_control(&raw.control(r), error_code::BAD_REQUEST, mentions);
+    }
+    let mut description = ControlRequest { scalar_count: 1, ..begin_request("nulnames", H, K, B, A) };
+    put(&mut description.description, b"push the T\n\tinto its outline, then stop");
+    let r = raw.control(description);
+    assert_eq!(r.error, 0, "a description may hold lines and tabs: {}", message(&r.message));
+    // Nothing was recorded under a cut name.
+    assert!(!daemon.recordings().join("AUDITESC7").exists());
+}
+
+#[test]
+fn the_rust_client_refuses_a_nul_in_the_task_name_before_sending() {
+    let daemon = DaemonProcess::start_serving("nul-client", "");
+    let monitor = Monitor::connect(ConnectOptions {
+        timeout: Duration::from_secs(10),
+        ..ConnectOptions::with_prefix(&daemon.prefix)
+    })
+    .unwrap();
+    for task in ["AUDITESC7\0/../../x", "tab\there"] {
+        let err = monitor.begin(EpisodeSpec::new(task, H, K, B, A)).err();
+        assert!(matches!(&err, Some(ClientError::InvalidInput(m)) if m.contains("task")), "{task:?}: {err:?}");
+    }
+    let mut spec = EpisodeSpec::new("nulclient", H, K, B, A);
+    spec.description = "line one\nline two\0hidden".into();
+    assert!(matches!(monitor.begin(spec), Err(ClientError::InvalidInput(_))));
+}

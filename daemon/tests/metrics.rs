@@ -342,4 +342,8 @@ fn a_taken_address_is_a_start_up_error_naming_the_key() {
     assert!(!status.success());
     let log = daemon.log();
     assert!(log.contains("metrics.listen") && log.contains(&address.to_string()), "{log}");
+    // The OS error is written once (it was doubled: the message and its source both held it).
+    let line = log.lines().find(|l| l.contains("cannot listen")).unwrap_or_else(|| panic!("{log}"));
+    assert_eq!(line.matches("os error").count(), 1, "{line}");
+    assert!(line.ends_with("cannot listen: Address already in use (os error 98)"), "{line}");
 }

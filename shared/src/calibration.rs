@@ -159,15 +159,21 @@ impl Threshold {
     pub fn too_few_episodes(&self) -> Option<String> {
         match self.rank {
             Some(rank) if rank > self.episodes => Some(format!(
-                "{} successful episodes are too few for the conformal rank {rank} at delta = {}: the threshold \
+                "{} too few for the conformal rank {rank} at delta = {}: the threshold \
                  is +inf (no alarm can be raised); use at least {} episodes or a larger delta",
-                self.episodes,
+                counted(self.episodes, "successful episode is", "successful episodes are"),
                 self.delta,
                 min_episodes(self.delta)
             )),
             _ => None,
         }
     }
+}
+
+/// `n` followed by the singular or the plural words: `1 successful episode is`, `2 successful
+/// episodes are` (messages name counts that may be 1).
+pub fn counted(n: usize, singular: &str, plural: &str) -> String {
+    format!("{n} {}", if n == 1 { singular } else { plural })
 }
 
 /// The fewest episodes whose conformal rank is within range: `(M + 1)(1 - delta) <= M`.
@@ -301,9 +307,10 @@ pub enum CalibrationError {
     NoEpisodes,
     /// Too few successful episodes for a band: its conformal rank is taken among half of them.
     #[error(
-        "{episodes} successful episodes are too few for a band threshold at delta = {delta}: its width is \
+        "{} too few for a band threshold at delta = {delta}: its width is \
          calibrated on {calibration} of them, fewer than the conformal rank needs; use at least {needed} \
-         episodes, a larger delta, or --threshold constant"
+         episodes, a larger delta, or --threshold constant",
+        counted(*episodes, "successful episode is", "successful episodes are")
     )]
     TooFewForBand {
         /// Successful episodes given.
@@ -615,6 +622,10 @@ mod tests {
         let t = conformal_threshold(&scores[..5], 0.05); // rank ceil(6 * 0.95) = 6 > 5
         assert_eq!(t.value, f64::INFINITY);
         assert!(t.too_few_episodes().unwrap().contains("+inf"));
+        assert!(t.too_few_episodes().unwrap().starts_with("5 successful episodes are too few"));
+        let one = conformal_threshold(&scores[..1], 0.05);
+        let text = one.too_few_episodes().unwrap();
+        assert!(text.starts_with("1 successful episode is too few for the conformal rank 2"), "{text}");
         assert!(!QuantileRule::Conformal.alarm(1e300, t.value));
         assert!(!QuantileRule::Conformal.alarm(19.0, 19.0));
         assert!(QuantileRule::Reference.alarm(19.0, 19.0));

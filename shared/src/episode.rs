@@ -122,6 +122,12 @@ pub enum EpisodeError {
     /// A required file does not exist.
     #[error("{}: missing file ({why})", path.display())]
     MissingFile { path: PathBuf, why: String },
+    /// The path given as an episode is not a folder (it does not exist, or is a file).
+    #[error(
+        "{}: {why}; an episode is a folder holding {META_FILE} and {ACTIONS_FILE} (docs/episode-format.md)",
+        path.display()
+    )]
+    NotAFolder { path: PathBuf, why: String },
     /// The file exists but cannot be read or written.
     #[error("{}: {source}", path.display())]
     Io {
@@ -507,16 +513,40 @@ fn first_non_finite(data: &[f32], shape: &[usize]) -> Option<(Vec<usize>, f32)> 
     Some((index, data[i]))
 }
 
+/// Why a folder without `episode.json` is no episode, with a hint when it holds episode
+/// folders (a recording folder given in place of one of its episodes).
+fn missing_meta_hint(dir: &Path) -> String {
+    let mut inner: Vec<String> = fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .flatten()
+                .filter(|e| e.path().join(META_FILE).is_file())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    inner.sort();
+    match inner.first() {
+        None => format!("every episode needs it: {} is not an episode folder", dir.display()),
+        Some(first) => format!(
+            "every episode needs it; {} holds {}, e.g. {first}: give one of them",
+            dir.display(),
+            if inner.len() == 1 { "1 episode folder".to_string() } else { format!("{} episode folders", inner.len()) }
+        ),
+    }
+}
+
 impl Episode {
     /// Reads the episode stored in `dir`. Errors name the file and the field at fault.
     pub fn load(dir: &Path) -> Result<Episode, EpisodeError> {
         if !dir.is_dir() {
-            return Err(EpisodeError::MissingFile { path: dir.to_path_buf(), why: "not an episode directory".into() });
+            let why = if dir.exists() { "a file, not a folder" } else { "no such folder" };
+            return Err(EpisodeError::NotAFolder { path: dir.to_path_buf(), why: why.into() });
         }
         let meta_path = dir.join(META_FILE);
         let text = fs::read_to_string(&meta_path).map_err(|source| match source.kind() {
             io::ErrorKind::NotFound => {
-                EpisodeError::MissingFile { path: meta_path.clone(), why: "every episode needs it".into() }
+                EpisodeError::MissingFile { path: meta_path.clone(), why: missing_meta_hint(dir) }
             }
             _ => EpisodeError::Io { path: meta_path.clone(), source },
         })?;

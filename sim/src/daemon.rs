@@ -55,7 +55,7 @@ pub struct DaemonProcess {
     pub dir: tempfile::TempDir,
     /// Where it records episodes.
     recording: PathBuf,
-    /// How it was started (for the report).
+    /// The binary it runs (for the report: `sentineld: started BINARY pid PID ...`).
     pub how: String,
     /// Whether its VLM monitor is on (recordings then end with `vlm.json`).
     vlm: bool,
@@ -97,7 +97,7 @@ impl DaemonProcess {
             config.vlm.answer_wait_s = Some(60.0);
         }
         let daemon = Launch::new(config, dir.path()).exit_with_parent(true).spawn()?;
-        let how = format!("{} (pid below)", daemon.binary().display());
+        let how = daemon.binary().display().to_string();
         Ok(DaemonProcess { daemon, prefix, dir, recording: recording.to_path_buf(), how, vlm: vlm_config.is_some() })
     }
 

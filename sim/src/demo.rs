@@ -208,9 +208,13 @@ pub fn run_config(cfg: &DemoConfig) -> Result<DemoOutcome> {
     let needed = min_episodes(cfg.delta);
     if cal_dirs.len() < needed {
         bail!(
-            "{} successful calibration rollouts are too few for delta = {} (conformal thresholds need M >= {needed}): \
+            "{} too few for delta = {} (conformal thresholds need M >= {needed}): \
              raise --calibration or --delta",
-            cal_dirs.len(),
+            sentinel_core::calibration::counted(
+                cal_dirs.len(),
+                "successful calibration rollout is",
+                "successful calibration rollouts are"
+            ),
             cfg.delta
         );
     }

@@ -160,9 +160,10 @@ pub fn print(json: &Value, scored: &[ScoredEpisode], cal: &CalibrationFile) {
              FPR = false alarms on successful episodes)\n{t}"
         ),
         None => println!(
-            "band threshold not fitted: {} calibration episodes are too few at delta = {} (a band takes its \
+            "band threshold not fitted: {} too few at delta = {} (a band takes its \
              conformal rank among half of them; see docs/offline-tools.md)",
-            cal.episodes, cal.delta
+            sentinel_core::calibration::counted(cal.episodes, "calibration episode is", "calibration episodes are"),
+            cal.delta
         ),
     }
     let a = &json["live_vs_offline"];

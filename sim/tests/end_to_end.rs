@@ -29,7 +29,11 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "demo failed:\n{stdout}\n{stderr}");
-    assert!(stdout.contains("sentineld: started"), "{stdout}");
+    let started = stdout.lines().find(|l| l.starts_with("sentineld: started ")).unwrap_or_else(|| panic!("{stdout}"));
+    // `sentineld: started BINARY pid PID on prefix ...`, said once.
+    let (binary, rest) = started["sentineld: started ".len()..].split_once(" pid ").expect("names the pid");
+    assert!(binary.ends_with("sentineld") && !binary.contains("pid"), "{started}");
+    assert!(rest.split(' ').next().is_some_and(|p| p.parse::<u32>().is_ok()), "{started}");
     assert!(stdout.contains("VLM: the daemon's monitor uses"), "{stdout}");
     for row in [
         "stac_mmd *",

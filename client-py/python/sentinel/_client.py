@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import warnings
@@ -28,6 +29,8 @@ __all__ = [
 
 #: Names of the fixed detector slots of a verdict, in slot order.
 DETECTOR_NAMES: Tuple[str, ...] = tuple(_native.DETECTOR_NAMES)
+# The built-in task presets (h, k, batch, action_dim, rate_hz known without arguments).
+TASK_PRESETS: Tuple[str, ...] = tuple(_native.TASK_PRESETS)
 
 ScalarsArg = Union[Mapping[str, float], Sequence[float], np.ndarray, None]
 
@@ -437,7 +440,12 @@ class Monitor:
             preset = _native.task_preset(task)
             if preset is None:
                 missing = [n for n, v in dims.items() if v is None]
-                raise InvalidInput(f"task {task!r} has no built-in preset; pass {', '.join(missing)}")
+                close = difflib.get_close_matches(task, TASK_PRESETS, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise InvalidInput(
+                    f"task {task!r} has no built-in preset (the presets: {', '.join(TASK_PRESETS)}{hint}); "
+                    f"pass {', '.join(missing)}"
+                )
             dims = {n: preset[n] if v is None else v for n, v in dims.items()}
             if rate_hz is None:
                 rate_hz = float(preset["rate_hz"])

@@ -10,6 +10,7 @@ PROTOCOL_VERSION: int
 MAX_DETECTORS: int
 SCALAR_BASE: int
 DETECTOR_NAMES: List[str]
+TASK_PRESETS: List[str]
 
 class Loan:
     """A check request loaned from shared memory; its views are invalidated when it ends."""

@@ -25,6 +25,29 @@ fn plain_name(name: &str) -> bool {
     !name.is_empty() && !name.starts_with('.') && name.chars().all(plain)
 }
 
+/// The text of a fixed-size wire field, refused (`bad_request` naming `name`) instead of cut:
+/// the text ends at the first NUL and only NUL padding may follow it (a NUL inside the text
+/// would silently shorten it), it is UTF-8, and it holds no control character (`\t` and
+/// `\n` only where `lines` allows them: the description).
+fn field_text<'a>(field: &'a [u8], name: &str, lines: bool) -> Result<&'a str, Refusal> {
+    let end = field.iter().position(|&b| b == 0).unwrap_or(field.len());
+    if let Some(at) = field[end..].iter().position(|&b| b != 0) {
+        return Err(Refusal::bad_request(format!(
+            "{name}: a NUL byte at offset {end} is followed by more text (byte {}): the field must end at its first NUL",
+            end + at
+        )));
+    }
+    let text = decode_text(field).map_err(|e| Refusal::bad_request(format!("{name}: {e}")))?;
+    let allowed = |c: char| lines && matches!(c, '\t' | '\n');
+    if let Some((at, c)) = text.char_indices().find(|&(_, c)| c.is_control() && !allowed(c)) {
+        return Err(Refusal::bad_request(format!(
+            "{name}: control character U+{:04X} at byte {at} is not allowed",
+            c as u32
+        )));
+    }
+    Ok(text)
+}
+
 /// A BEGIN request decoded and checked on its own (before the catalog is asked).
 pub(super) struct BeginRequest {
     /// The task name (plain: it becomes a file name).
@@ -53,9 +76,7 @@ impl BeginRequest {
     /// Decodes the texts and checks names, numbers, the per-dimension `limits` and the
     /// shape's own rules (B >= 2, |A| >= 1, 0 < k < h), in that order.
     pub fn decode(r: &ControlRequest, limits: &LimitsConfig) -> Result<BeginRequest, Refusal> {
-        let text = |field: &[u8], name: &str| {
-            decode_text(field).map(str::to_owned).map_err(|e| Refusal::bad_request(format!("{name}: {e}")))
-        };
+        let text = |field: &[u8], name: &str| field_text(field, name, false).map(str::to_owned);
         let task = text(&r.task, "task")?;
         // The name becomes a file name (task settings, recordings): no separators, no dot files.
         if !plain_name(&task) {
@@ -69,7 +90,7 @@ impl BeginRequest {
                 return Err(Refusal::bad_request(format!("{name} = {value} must be finite and >= 0 (0: none)")));
             }
         }
-        let description = text(&r.description, "description")?;
+        let description = field_text(&r.description, "description", true)?.to_owned();
         let names_text = text(&r.scalar_names, "scalar_names")?;
         let (h, k, b, a, s) = (
             r.horizon as usize,

@@ -24,7 +24,16 @@ fn non_finite(payload: &[f32], i: usize, layout: &CheckLayout, chunk: usize, a: 
     } else {
         format!("scalar {}", i - layout.batch_len - layout.executed_len)
     };
-    Refusal::new(ErrorCode::NonFinite, format!("{} at {place} (limit 1e15)", payload[i]))
+    Refusal::new(ErrorCode::NonFinite, non_finite_message(payload[i], &place))
+}
+
+/// The words of a [`non_finite`] refusal: what the value is and what is accepted.
+fn non_finite_message(value: f32, place: &str) -> String {
+    if value.is_finite() {
+        format!("{value:e} at {place}: its magnitude is above the limit, 1e15")
+    } else {
+        format!("{value} at {place}: values must be finite (and at most 1e15 in magnitude)")
+    }
 }
 
 /// What a check's header must pass before its episode is asked: the protocol version, known
@@ -140,6 +149,17 @@ impl Daemon {
         if let Err(e) = active.send_copy(verdict) {
             tracing::warn!(error = ?e, "cannot answer a check");
         }
+        // The observation stream, after the answer so the client never waits for it.
+        if !resend {
+            let task = episode.as_deref().map_or("", |e| e.task.as_str());
+            crate::events::publish_check(&mut self.events, header.episode_id, task, &verdict);
+        }
+        if fresh
+            && let Some(episode) = episode.as_deref()
+            && let Some(answer) = episode.vlm.as_ref().and_then(crate::vlm_link::VlmLinkEpisode::new_answer)
+        {
+            crate::events::publish_vlm_answer(&mut self.events, episode, header.query_index, &answer);
+        }
         let Some(episode) = episode else {
             return; // unknown episode: nobody to wake but the sender, who polls on its slice
         };
@@ -208,5 +228,26 @@ impl Daemon {
             }
         }
         n
+    }
+}
+
+#[cfg(test)]
+mod wording_tests {
+    use super::non_finite_message;
+
+    #[test]
+    fn a_bad_value_is_said_in_words() {
+        assert_eq!(
+            non_finite_message(f32::NAN, "sample 3, step 2, dim 1"),
+            "NaN at sample 3, step 2, dim 1: values must be finite (and at most 1e15 in magnitude)"
+        );
+        assert_eq!(
+            non_finite_message(f32::NEG_INFINITY, "scalar 0"),
+            "-inf at scalar 0: values must be finite (and at most 1e15 in magnitude)"
+        );
+        assert_eq!(
+            non_finite_message(-3e16, "executed chunk step 0, dim 1"),
+            "-3e16 at executed chunk step 0, dim 1: its magnitude is above the limit, 1e15"
+        );
     }
 }

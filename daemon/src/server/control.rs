@@ -20,6 +20,12 @@ impl Daemon {
         let mut request = *active.payload();
         let mut response = ControlResponse { op: request.op, ..ControlResponse::default() };
         let result = self.control(&mut request, active.origin(), &mut response);
+        if result.is_ok()
+            && request.op == op::BEGIN
+            && let Some(episode) = self.episodes.get(&response.episode_id)
+        {
+            crate::events::publish_begin(&mut self.events, episode, &request.scalar_names, response.flags);
+        }
         self.fill_status(&mut response, request.op == op::STATUS);
         self.metrics.set_counts(self.clients.len(), self.episodes.len());
         if let Err(refusal) = result {

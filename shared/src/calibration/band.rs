@@ -166,6 +166,9 @@ mod tests {
         let refs: Vec<&[f64]> = t.iter().map(Vec::as_slice).collect();
         let err = ThresholdBand::fit(&refs, 0.05).unwrap_err();
         assert!(err.to_string().contains("at least 38"), "{err}");
+        assert!(err.to_string().starts_with("20 successful episodes are too few"), "{err}");
+        let err = ThresholdBand::fit(&[&[0.0, 1.0]], 0.05).unwrap_err().to_string();
+        assert!(err.starts_with("1 successful episode is too few for a band threshold"), "{err}");
         assert!(ThresholdBand::fit(&[&[0.0, f64::NAN]], 0.5).is_err());
         assert!(ThresholdBand::fit(&[&[]], 0.5).is_err());
         assert!(ThresholdBand::fit(&[], 0.5).is_err());

@@ -9,11 +9,13 @@
 //! with explicit padding, so ctypes, C and C++ see the same layout as Rust.
 
 mod codes;
+mod events;
 mod messages;
 mod names;
 mod text;
 
 pub use codes::{ErrorCode, UnknownErrorCode, error_code};
+pub use events::{EVENT_TEXT_LEN, Event, event_kind, reload_flags};
 pub use messages::{
     CheckHeader, CheckLayout, ControlRequest, ControlResponse, FrameHeader, Verdict, check_flags, control_flags,
     detector, op, success_label, verdict_flags, vlm_status,
