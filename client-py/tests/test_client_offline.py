@@ -104,8 +104,11 @@ def test_score_episode_subsamples_reproducibly(tmp_path):
 
 
 def test_score_episode_bad_input_names_the_file(tmp_path):
-    with pytest.raises(sentinel.InvalidInput, match="not an episode directory"):
+    with pytest.raises(sentinel.InvalidInput, match=r"missing: no such folder; an episode is a folder holding episode\.json"):
         sentinel.score_episode(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(sentinel.InvalidInput, match=r"empty/episode\.json"):
+        sentinel.score_episode(tmp_path / "empty")
     ep = write_episode(tmp_path / "ep", drifting_batches(8, 3, 8, 8, 2), 4)
     (ep / "episode.json").write_text('{"format": "sentinel.episode.v1", "task": "t", "h": 8, "k": 8, '
                                      '"action_dim": 2, "rate_hz": 10.0}')
