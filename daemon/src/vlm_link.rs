@@ -215,21 +215,22 @@ impl VlmLinkEpisode {
 
 impl VlmLinkEpisode {
     /// The monitor's latest answer when it is newer than the last one this returned (for the
-    /// event stream). Copies the answer's text, so it allocates, but only once per answer: the
-    /// monitor answers a few times per episode at most, never once per check.
-    pub fn new_answer(&self) -> Option<VlmAnswerNote> {
-        let status = self.episode.status();
-        if status.answered_unix_ns == 0 || status.answered_unix_ns == self.announced_ns.get() {
+    /// event stream), read from `verdict`, which [`VlmLinkEpisode::on_check`] filled: no second
+    /// look at the monitor's status per check. Copies the answer's text, so it allocates, but
+    /// only once per answer: the monitor answers a few times per episode at most.
+    pub fn new_answer(&self, verdict: &Verdict) -> Option<VlmAnswerNote> {
+        let answered = verdict.vlm_answer_unix_ns;
+        if verdict.flags & verdict_flags::VLM == 0 || answered == 0 || answered == self.announced_ns.get() {
             return None;
         }
-        self.announced_ns.set(status.answered_unix_ns);
+        self.announced_ns.set(answered);
         let queries = self.episode.answers();
         let answer = queries.last().and_then(|q| q.answers.last());
         let text = answer.and_then(|a| a.text.clone().or_else(|| a.error.clone())).unwrap_or_default();
         Some(VlmAnswerNote {
-            state: status.state.into(),
-            alarm: status.alarm,
-            answered_unix_ns: status.answered_unix_ns,
+            state: verdict.vlm_status,
+            alarm: verdict.flags & verdict_flags::VLM_ALARM != 0,
+            answered_unix_ns: answered,
             text,
         })
     }

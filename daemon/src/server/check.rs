@@ -156,7 +156,7 @@ impl Daemon {
         }
         if fresh
             && let Some(episode) = episode.as_deref()
-            && let Some(answer) = episode.vlm.as_ref().and_then(crate::vlm_link::VlmLinkEpisode::new_answer)
+            && let Some(answer) = episode.vlm.as_ref().and_then(|link| link.new_answer(&verdict))
         {
             crate::events::publish_vlm_answer(&mut self.events, episode, header.query_index, &answer);
         }
