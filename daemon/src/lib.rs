@@ -32,6 +32,7 @@ pub mod episode_record;
 pub mod episode_state;
 pub mod events;
 pub mod fds;
+pub mod heap;
 pub mod liveness;
 pub mod metrics;
 pub mod ports;

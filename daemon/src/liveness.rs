@@ -25,19 +25,6 @@ type Monitoring = <ipc::Service as iceoryx2::service::Service>::Monitoring;
 /// The configuration of the node monitors (their directory, prefix and suffix).
 type MonitoringConfig = <Monitoring as NamedConceptMgmt>::Configuration;
 
-/// Gives the heap's free memory back to the system (glibc `malloc_trim(0)`, every arena):
-/// called when clients have left, so that the memory of their ended episodes (STAC
-/// workspaces, recording buffers, freed by then) does not stay in the daemon's RSS after a
-/// burst. Off the check path (the liveness thread); the check path allocates nothing, so the
-/// arena locks it takes for a few milliseconds delay no check.
-pub fn give_memory_back() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only walks and releases the allocator's own free memory.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}
-
 /// Shortest time between two full listings (`Node::list`) that clean the same dead nodes.
 pub const CLEAN_EVERY: Duration = Duration::from_secs(10);
 
@@ -183,7 +170,7 @@ fn watch(config: Config, period: Duration, stop: Arc<AtomicBool>, sender: Sender
     // The dead nodes the last cleaning was for, and when it ran.
     let mut cleaned: Vec<u128> = Vec::new();
     let mut last_clean: Option<Instant> = None;
-    // Nodes alive at the last look: fewer now means clients left (see give_memory_back).
+    // Nodes alive at the last look: fewer now means clients left (see crate::heap::give_memory_back).
     let mut last_alive = 0usize;
     while !stop.load(Ordering::Relaxed) {
         let started = Instant::now();
@@ -209,7 +196,7 @@ fn watch(config: Config, period: Duration, stop: Arc<AtomicBool>, sender: Sender
                 }
                 cleaned = dead;
                 if report.alive.len() < last_alive {
-                    give_memory_back();
+                    crate::heap::give_memory_back();
                 }
                 last_alive = report.alive.len();
                 if failures > 0 {

@@ -786,7 +786,7 @@ fn finish_loop(receiver: Receiver<Finishing>, shared: Arc<Shared>, warn_above: u
         }
         // A burst of episodes saved, none waiting: their buffers are free, give them back.
         if finished && waiting.is_empty() {
-            crate::liveness::give_memory_back();
+            crate::heap::give_memory_back();
         }
         if shared.max_age.is_some() && last_sweep.elapsed() >= AGE_SWEEP {
             last_sweep = Instant::now();
