@@ -19,6 +19,11 @@ bin="${CARGO_TARGET_DIR:-$root/target}/release"
 out="$root/examples-out/demo"
 mkdir -p "$out"
 
+# The demo writes plots/<split>.rrd (Rerun) with the Python viewer when that Python has it: the
+# repository's .venv (scripts/python-env.sh, then scripts/test-python.sh --install-only).
+if [[ -z "${SENTINEL_PYTHON:-}" && -x "$root/.venv/bin/python" ]]; then
+    export SENTINEL_PYTHON="$root/.venv/bin/python"
+fi
 "$bin/sentinel" demo --out "$out" "$@"
 
 echo

@@ -15,8 +15,9 @@ venv="$root/.venv-lerobot"
 python="${PYTHON:-python3.11}"
 command -v "$python" >/dev/null 2>&1 || python=python3
 # LeRobot 0.4.4 is the newest release for CPython 3.11 (0.5 needs 3.12). numpy, pytest and
-# maturin match scripts/python-env.sh's pins.
-pins=(lerobot==0.4.4 numpy==2.3.5 pytest==8.4.2 maturin==1.16.0)
+# maturin match scripts/python-env.sh's pins, and so does rerun-sdk (LeRobot 0.4.4 requires
+# >=0.24.0,<0.27.0; sentinel's `view` extra the same range): one version in both venvs.
+pins=(lerobot==0.4.4 numpy==2.3.5 pytest==8.4.2 maturin==1.16.0 rerun-sdk==0.26.2)
 stamp="$venv/.sentinel-pins"
 want="${pins[*]}"
 

@@ -7,6 +7,7 @@ pub mod client;
 pub mod configs;
 pub mod echo;
 pub mod machine;
+pub mod observer;
 pub mod plan;
 pub mod plot;
 pub mod pool;

@@ -64,6 +64,15 @@ struct Args {
     /// daemon's config and log) and print where it is.
     #[arg(long)]
     keep_work: bool,
+    /// More sentineld TOML merged into every case's daemon config after the bench's own, e.g.
+    /// `--daemon-toml $'[compute]\nkeep_ready = false'` (an A/B of a setting on one binary).
+    #[arg(long)]
+    daemon_toml: Option<String>,
+    /// Also run pusht at the paced rate beside a stopped (SIGSTOP), a spinning and a
+    /// refreshing (as `sentinel top`) observer of the daemon's event stream, each after the same
+    /// case with none.
+    #[arg(long)]
+    observers: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -112,6 +121,16 @@ enum Mode {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// (internal) An observer of the event stream (`--observers`).
+    #[command(hide = true)]
+    Observer {
+        /// Service prefix.
+        #[arg(long)]
+        prefix: String,
+        /// What it does while the case runs.
+        #[arg(long, value_enum)]
+        mode: sentinel_bench::observer::ObserverMode,
+    },
     /// (internal) One client process of a storm case.
     #[command(hide = true)]
     StormClient {
@@ -148,6 +167,7 @@ fn main() -> Result<()> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     match args.mode {
         Some(Mode::Client { plan }) => sentinel_bench::client::run_client_process(&plan),
+        Some(Mode::Observer { prefix, mode }) => sentinel_bench::observer::run_observer(&prefix, mode),
         Some(Mode::StormClient { prefix, index, checks, rate_hz }) => {
             sentinel_bench::storm::run_client(&prefix, index, checks, rate_hz)
         }
@@ -206,6 +226,8 @@ fn main() -> Result<()> {
                 plot: !args.no_plot,
                 vlm: !args.no_vlm,
                 keep_work: args.keep_work,
+                daemon_toml: args.daemon_toml.clone(),
+                observers: args.observers,
                 command: std::env::args().collect::<Vec<_>>().join(" "),
             };
             run::run(&options).map(|_| ())

@@ -285,53 +285,43 @@ fn vlm_cell(on: bool) -> &'static str {
     if on { "on" } else { "off" }
 }
 
-/// The event-driven 10 Hz, one-thread, synchronous run of `config` (VLM off: the targets are
-/// about STAC's part).
-fn find<'a>(runs: &'a [Run], config: &str, client: &str, clients: usize) -> Option<&'a Run> {
-    find_variant(runs, config, client, clients, 1, false)
-}
-
-/// [`find`] with `threads` compute threads, sync or async.
+/// The event-driven 10 Hz run of `config` with `threads` compute threads, sync or async,
+/// one client, VLM off (the targets are about STAC's part), precompute on (the default).
 fn find_variant<'a>(
     runs: &'a [Run],
     config: &str,
     client: &str,
-    clients: usize,
     threads: usize,
     asynchronous: bool,
 ) -> Option<&'a Run> {
-    find_where(runs, config, client, clients, |r| {
-        r.threads == threads && r.asynchronous == asynchronous && r.precompute
-    })
-}
-
-/// The event-driven 10 Hz run of `config`, VLM off, that `matches`.
-fn find_where<'a>(
-    runs: &'a [Run],
-    config: &str,
-    client: &str,
-    clients: usize,
-    matches: impl Fn(&Run) -> bool,
-) -> Option<&'a Run> {
     runs.iter().find(|r| {
         !r.vlm
-            && matches(r)
+            && r.threads == threads
+            && r.asynchronous == asynchronous
+            && r.precompute
             && r.config == config
             && r.client == client
-            && r.clients == clients
+            && r.clients == 1
             && r.wake == "event"
             && r.rate_hz.is_some_and(|h| (h - 10.0).abs() < 1e-9)
             && r.added_us.is_some()
     })
 }
 
-/// The issue's targets, evaluated on event-driven 10 Hz runs.
+/// The paper's three configs: the latency targets are theirs.
+const PAPER_CONFIGS: [&str; 3] = ["pusht", "close_box", "push_chair"];
+/// Every config the bench knows.
+const ALL_CONFIGS: [&str; 4] = ["pusht", "close_box", "push_chair", "vla_stress"];
+
+/// Issue 24's targets, evaluated on the event-driven, single-client 10 Hz runs (both thread
+/// counts, Rust and Python clients where measured; the issue judges the Rust client at the
+/// default config). The in-process and offline targets are other tools' (named in the line).
 pub fn targets(runs: &[Run]) -> Vec<Target> {
     let mut out = Vec::new();
     for client in ["rust", "python"] {
         for threads in [1, 2] {
-            for config in ["pusht", "close_box", "push_chair", "vla_stress"] {
-                let run = find_variant(runs, config, client, 1, threads, false);
+            for config in PAPER_CONFIGS {
+                let run = find_variant(runs, config, client, threads, false);
                 out.push(Target {
                     target: format!("{config}, {client} client, {threads} thread(s), 10 Hz, sync: added p99 < 1000 us"),
                     measured: run
@@ -340,69 +330,59 @@ pub fn targets(runs: &[Run]) -> Vec<Target> {
                     met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
                 });
             }
-        }
-    }
-    for client in ["rust", "python"] {
-        for threads in [1, 2] {
-            for config in ["pusht", "close_box", "push_chair"] {
-                let run = find_variant(runs, config, client, 1, threads, true);
+            for config in ALL_CONFIGS {
+                let run = find_variant(runs, config, client, threads, true);
                 let (submit, rtt) = (run.and_then(|r| r.submit_us), run.and_then(|r| r.rtt_us));
+                let paper = PAPER_CONFIGS.contains(&config);
                 out.push(Target {
-                    target: format!(
-                        "{config}, {client} client, {threads} thread(s), 10 Hz, async: submit p50 <= 30 us, \
-                         verdict ready p99 < 1000 us after submit"
-                    ),
+                    target: if paper {
+                        format!(
+                            "{config}, {client} client, {threads} thread(s), 10 Hz, async: submit p50 <= 30 us, \
+                             verdict ready p99 < 1000 us after submit"
+                        )
+                    } else {
+                        format!("{config}, {client} client, {threads} thread(s), 10 Hz, async: submit p50 <= 30 us")
+                    },
                     measured: match (submit, rtt) {
                         (Some(s), Some(t)) => format!("submit p50 {:.1} us, verdict ready p99 {:.0} us", s.p50, t.p99),
                         _ => "not measured".into(),
                     },
-                    met: submit.zip(rtt).map(|(s, t)| s.p50 <= 30.0 && t.p99 < 1000.0),
+                    met: submit.zip(rtt).map(|(s, t)| s.p50 <= 30.0 && (!paper || t.p99 < 1000.0)),
                 });
             }
         }
     }
-    let run = find(runs, "pusht", "rust", 1);
-    out.push(Target {
-        target: "pusht, rust client, 10 Hz: added p50 <= 2 x floor p50".into(),
-        measured: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {
-            (Some(a), Some(f)) => {
-                let compute = run.and_then(|r| r.daemon_compute_us).map_or(f64::NAN, |c| c.p50);
-                format!(
-                    "added {:.0} us, floor {:.0} us ({:.2}x); of the added, daemon compute p50 {compute:.0} us, \
-                     the rest {:.0} us",
-                    a.p50,
-                    f.p50,
-                    a.p50 / f.p50,
-                    a.p50 - compute
-                )
+    // Two threads never worse than one: the round trip's p50 and p99, row against row.
+    for client in ["rust", "python"] {
+        for asynchronous in [false, true] {
+            for config in ALL_CONFIGS {
+                let rtt = |threads| find_variant(runs, config, client, threads, asynchronous).and_then(|r| r.rtt_us);
+                let mode = if asynchronous { "async" } else { "sync" };
+                out.push(Target {
+                    target: format!(
+                        "{config}, {client} client, 10 Hz, {mode}: 2 threads never worse than 1 (round trip p50 and p99)"
+                    ),
+                    measured: rtt(1).zip(rtt(2)).map_or("not measured".into(), |(one, two)| {
+                        format!("p50 {:.0} -> {:.0} us, p99 {:.0} -> {:.0} us", one.p50, two.p50, one.p99, two.p99)
+                    }),
+                    met: rtt(1).zip(rtt(2)).map(|(one, two)| two.p50 <= one.p50 && two.p99 <= one.p99),
+                });
             }
-            _ => "not measured".into(),
-        },
-        met: match (run.and_then(|r| r.added_us), run.and_then(|r| r.floor_us)) {
-            (Some(a), Some(f)) => Some(a.p50 <= 2.0 * f.p50),
-            _ => None,
-        },
-    });
-    let run = find(runs, "pusht", "rust", 64);
-    out.push(Target {
-        target: "pusht, 64 concurrent policies at 10 Hz: added p99 < 1000 us".into(),
-        measured: run
-            .and_then(|r| r.added_us)
-            .zip(run.and_then(|r| r.rtt_us))
-            .map_or("not measured".into(), |(a, t)| format!("added {:.0} us (round trip {:.0} us)", a.p99, t.p99)),
-        met: run.and_then(|r| r.added_us).map(|a| a.p99 < 1000.0),
-    });
-    // Judged on the default (precompute on); the run without it shows what the precompute costs.
-    let without = find_where(runs, "pusht", "rust", 64, |r| r.threads == 1 && !r.asynchronous && !r.precompute)
-        .and_then(|r| r.daemon_cpu_percent);
-    out.push(Target {
-        target: "pusht, 64 concurrent policies at 10 Hz: daemon < 25% of one core".into(),
-        measured: run.and_then(|r| r.daemon_cpu_percent).map_or("not measured".into(), |c| {
-            let without = without.map_or(String::new(), |w| format!(" ([compute] precompute = false: {w:.1}%)"));
-            format!("{c:.1}%{without}")
-        }),
-        met: run.and_then(|r| r.daemon_cpu_percent).map(|c| c < 25.0),
-    });
+        }
+    }
+    for (target, measured_by) in [
+        (
+            "one thread, in process: every shape <= 2x its compute floor (pusht, push_chair, D = 256, D = 800)",
+            "cargo bench -p sentinel-core --bench stac",
+        ),
+        ("sentinel score, whole process: >= 100x the scikit-learn path on the same episode", "docs/offline-tools.md"),
+        (
+            "exactness: NumPy reference at 1e-4, bit-identical across thread counts",
+            "scripts/test-python.sh, shared/tests/stac_threads.rs",
+        ),
+    ] {
+        out.push(Target { target: target.into(), measured: format!("not measured here ({measured_by})"), met: None });
+    }
     out
 }
 

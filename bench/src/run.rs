@@ -10,6 +10,7 @@ use anyhow::{Context, Result, bail};
 
 use crate::configs::BenchConfig;
 use crate::echo::WakeMode;
+use crate::observer::{Observer, ObserverMode};
 use crate::plan::{ClientPlan, ClientSamples, client_phase, pacing_text};
 use crate::plot::Panel;
 use crate::processes::{self, ClientProcess};
@@ -66,6 +67,10 @@ pub struct Options {
     pub vlm: bool,
     /// Keep the work folder (per-client samples, daemon configs and logs) instead of deleting it.
     pub keep_work: bool,
+    /// More sentineld TOML merged into every case's daemon config (`--daemon-toml`).
+    pub daemon_toml: Option<String>,
+    /// Also run pusht paced beside stopped, spinning and refreshing observers of the event stream.
+    pub observers: bool,
     /// The command line, for the report.
     pub command: String,
 }
@@ -114,6 +119,8 @@ pub struct Case {
     pub asynchronous: bool,
     /// The daemon's `[compute] precompute` (idle loop time prepares each episode's next check).
     pub precompute: bool,
+    /// An observer of the daemon's event stream running beside the case (`--observers`).
+    pub observer: Option<ObserverMode>,
 }
 
 /// The `[compute] threads` and sync / async variants every config runs in, Rust and Python.
@@ -159,6 +166,7 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         threads: 1,
         asynchronous: false,
         precompute: true,
+        observer: None,
     };
     let mut cases = Vec::new();
     for &wake in wakes {
@@ -197,6 +205,18 @@ pub fn plan_cases(options: &Options) -> Result<Vec<Case>> {
         && let Some(config) = &crowd
     {
         cases.push(rust(config, rate, 1, episodes, paced_queries(1), WakeMode::BusyPoll));
+    }
+    // Issue 23's target: pusht, one client, paced, beside a stopped, a spinning and a
+    // `sentinel top`-like observer of the event stream, each after a case with none, so rows
+    // of one run compare.
+    if options.observers
+        && let Some(config) = &crowd
+    {
+        for observer in [ObserverMode::Stopped, ObserverMode::Spinning, ObserverMode::Refreshing] {
+            let case = rust(config, rate, 1, episodes, paced_queries(1), WakeMode::Event);
+            cases.push(case.clone());
+            cases.push(Case { observer: Some(observer), ..case });
+        }
     }
     Ok(cases)
 }
@@ -353,6 +373,9 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     let start_daemon = || -> Result<Daemon> {
         let mut config = processes::daemon_config(&prefix, case.wake, vlm_config.as_deref());
         config.merge_toml(&format!("[compute]\nthreads = {}\nprecompute = {}\n", case.threads, case.precompute))?;
+        if let Some(extra) = &options.daemon_toml {
+            config.merge_toml(extra).context("--daemon-toml")?;
+        }
         Ok(Launch::new(config, &daemon_dir).binary(&options.sentineld).spawn()?)
     };
     let with_log = |e: anyhow::Error| e.context(format!("sentineld log:\n{}", processes::daemon_log(&daemon_dir)));
@@ -360,6 +383,14 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     let mut merged = match (case.client, case.wake) {
         (ClientKind::Rust, WakeMode::Event) => {
             let mut daemon = start_daemon()?;
+            let _observer = match case.observer {
+                Some(mode) => {
+                    let mut observer = Observer::start(&prefix, mode)?;
+                    observer.settle()?;
+                    Some(observer)
+                }
+                None => None,
+            };
             let _echo = processes::start_echo(&prefix, case.wake, case.clients)?;
             let specs =
                 (0..case.clients).map(|i| (ClientKind::Rust, plan(i, true, true, i == 0, client_phase(i)))).collect();
@@ -433,6 +464,9 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
              episode, answers after {} s, {VLM_MAX_FRAMES} frames each): {vlm}",
             VLM_ANSWER_LATENCY.as_secs_f64()
         ));
+    }
+    if let Some(observer) = case.observer {
+        pacing.push_str(&format!("; observer of the event stream: {}", observer.name()));
     }
     if case.wake == WakeMode::BusyPoll {
         pacing
@@ -561,6 +595,7 @@ pub fn run(options: &Options) -> Result<Report> {
                                 threads,
                                 asynchronous,
                                 precompute: true,
+                                observer: None,
                             });
                         }
                     }
@@ -631,6 +666,7 @@ pub fn run(options: &Options) -> Result<Report> {
                 threads: 1,
                 asynchronous: false,
                 precompute: true,
+                observer: None,
             };
             let sklearn = times.sklearn.get(name).map(Vec::as_slice);
             let mut run = summarise(&case, &Merged::default(), sklearn, Some(note.clone()));

@@ -5,6 +5,7 @@
 //! - `sentinel evaluate --calibration FILE EPISODES...` reports detection metrics (and plots);
 //! - `sentinel status` shows a running `sentineld`;
 //! - `sentinel top` watches one live (its event stream and status), `--once` as plain text;
+//! - `sentinel view EPISODE_DIR --rrd OUT.rrd` shows episodes in Rerun (the Python viewer);
 //! - `sentinel vlm EPISODE` asks the configured VLM about a recorded episode;
 //! - `sentinel demo` runs the end-to-end demo of the `sentinel-sim` crate, `sentinel budget`
 //!   its sample-budget study.
@@ -28,6 +29,7 @@ mod score;
 mod settings;
 mod status;
 mod top;
+mod view;
 mod vlm;
 
 use clap::{Parser, Subcommand};
@@ -62,6 +64,9 @@ enum Command {
     Budget(sentinel_sim::budget::BudgetArgs),
     /// Ask the configured VLM about a recorded episode, once, and print its answer and verdict.
     Vlm(vlm::Args),
+    /// Show recorded episodes (or, `--live`, a running sentineld's events) in Rerun: runs
+    /// `python -m sentinel.view` (`pip install 'sentinel-robot-monitor[view]'`).
+    View(view::Args),
 }
 
 /// Writes to stdout; exits with success when the reader has gone (broken pipe).
@@ -95,6 +100,7 @@ fn main() -> std::process::ExitCode {
         #[cfg(feature = "demo")]
         Command::Budget(args) => sentinel_sim::budget::run(&args).map(|_| std::process::ExitCode::SUCCESS),
         Command::Vlm(args) => vlm::run(args),
+        Command::View(args) => view::run(args),
     };
     match result {
         Ok(code) => code,

@@ -5,7 +5,8 @@ batch as a NumPy formula does; the wheel's own programs are on PATH and say the 
 (`sentineld --version`, `sentinel --version`); the wheel's `sentineld` starts with nothing but
 its built-in default from an empty folder (`--prefix` only); the README's snippet and a
 synchronous and an asynchronous check run against the wheel's `sentineld`, which records them;
-and the wheel's `sentinel calibrate` calibrates on those recordings. Exits non-zero on the first
+and the wheel's `sentinel calibrate` calibrates on those recordings; `sentinel view`, without
+the `view` extra, says what to install. Exits non-zero on the first
 failure.
 
     python -I client-py/smoke/wheel_smoke.py --cargo-toml Cargo.toml [--sentineld BIN]
@@ -231,6 +232,13 @@ def main() -> None:
         pngs = sorted(plots.glob("*.png"))
         check(bool(pngs) and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs),
               f"the wheel's `sentinel evaluate --plots` draws {len(pngs)} PNG plots")
+        # `sentinel view` runs the venv's Python (beside the wheel's `sentinel`), which has
+        # `sentinel.view` but not the `view` extra here: a clear error naming the install.
+        done = subprocess.run([programs["sentinel"], "view", str(episodes[0]), "--rrd", str(tmp / "x.rrd")],
+                              capture_output=True, text=True, timeout=60)
+        check(done.returncode != 0 and "pip install 'sentinel-robot-monitor[view]'" in done.stderr
+              and "beside the sentinel executable" in done.stderr and not (tmp / "x.rrd").exists(),
+              f"the wheel's `sentinel view` without rerun-sdk says what to install ({done.stderr.strip()})")
     print(f"wheel smoke test passed: sentinel-robot-monitor {sentinel.__version__}")
 
 

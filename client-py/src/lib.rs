@@ -7,6 +7,7 @@
 //! exceptions and the type stubs.
 
 mod errors;
+mod events;
 mod loan;
 mod offline;
 mod online;
@@ -22,9 +23,11 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<online::NativeMonitor>()?;
     m.add_class::<online::NativeEpisode>()?;
     m.add_class::<loan::Loan>()?;
+    m.add_class::<events::EventStream>()?;
     m.add_function(wrap_pyfunction!(offline::stac, m)?)?;
     m.add_function(wrap_pyfunction!(offline::score_episode, m)?)?;
     m.add_function(wrap_pyfunction!(offline::task_preset, m)?)?;
+    m.add_function(wrap_pyfunction!(offline::calibration, m)?)?;
     m.add_function(wrap_pyfunction!(online::daemon_status, m)?)?;
     m.add_function(wrap_pyfunction!(online::daemon_status_detail, m)?)?;
     // The package version is the crate's (the workspace version, which maturin also writes

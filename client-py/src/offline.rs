@@ -112,7 +112,7 @@ pub fn score_episode<'py>(
     Ok(out)
 }
 
-/// The shape settings of a built-in task preset (`pusht`, `close_box`, `push_chair`), or `None`.
+/// The shape and STAC settings of a built-in task preset (`pusht`, `close_box`, `push_chair`), or `None`.
 #[pyfunction]
 pub fn task_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Option<Bound<'py, PyDict>>> {
     let Ok(task) = sentinel_core::task::TaskConfig::preset(name) else { return Ok(None) };
@@ -122,5 +122,34 @@ pub fn task_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Option<Bound<'p
     out.set_item("action_dim", task.action_dim)?;
     out.set_item("batch", task.batch)?;
     out.set_item("rate_hz", task.rate_hz)?;
+    // The preset's STAC settings (what the daemon scores the task's episodes with).
+    out.set_item("mmd_gamma", task.stac.mmd_gamma.to_string())?;
+    out.set_item("kde_bandwidth", task.stac.kde_bandwidth.to_string())?;
+    out.set_item("mask", task.stac.mask.clone())?;
+    out.set_item("alarm", task.stac.alarm.clone())?;
     Ok(Some(out))
+}
+
+/// A calibration file read and checked by the code the daemon runs: its task, STAC settings,
+/// alarm detectors, alarm rule (`strict`: alarm on `score > threshold`, else `>=`) and, per
+/// calibrated detector, its threshold at each of `queries` queries (a band's value there, or
+/// the constant).
+#[pyfunction]
+pub fn calibration<'py>(py: Python<'py>, path: PathBuf, queries: usize) -> PyResult<Bound<'py, PyDict>> {
+    use sentinel_core::calibration::{CalibrationFile, QuantileRule};
+    let file = CalibrationFile::load(&path).map_err(|e| invalid(e.to_string()))?;
+    let out = PyDict::new(py);
+    out.set_item("task", &file.task)?;
+    out.set_item("alarm", file.stac.alarm.clone())?;
+    out.set_item("mmd_gamma", file.stac.mmd_gamma.to_string())?;
+    out.set_item("kde_bandwidth", file.stac.kde_bandwidth.to_string())?;
+    out.set_item("mask", file.stac.mask.clone())?;
+    out.set_item("strict", file.quantile == QuantileRule::Conformal)?;
+    let thresholds = PyDict::new(py);
+    for name in file.thresholds.keys() {
+        let curve: Vec<f64> = (0..queries).map(|q| file.threshold_at(name, q).unwrap_or(f64::INFINITY)).collect();
+        thresholds.set_item(name, curve.into_pyarray(py))?;
+    }
+    out.set_item("thresholds", thresholds)?;
+    Ok(out)
 }

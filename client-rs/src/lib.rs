@@ -48,6 +48,7 @@
 mod connection;
 mod episode;
 mod error;
+mod events;
 mod status;
 
 use std::sync::Arc;
@@ -55,6 +56,7 @@ use std::sync::Arc;
 pub use connection::{ConnectOptions, DaemonLimits};
 pub use episode::{CheckBuffer, Episode, EpisodeSpec, VlmAnswers};
 pub use error::ClientError;
+pub use events::EventSubscriber;
 pub use sentinel_core::vlm::{self, VlmRecord, VlmState};
 pub use sentinel_core::wire::{self, Verdict};
 pub use status::{CalibratedTask, DaemonStatus, RejectedCalibration, StatusDetail, query_status, query_status_detail};

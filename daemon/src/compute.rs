@@ -4,12 +4,19 @@
 //! before. With more, a rayon pool is built once at start-up that counts the event-loop thread
 //! as its first member (rayon's `use_current_thread`): a check's blocks are handed to the other
 //! members through the loop thread's own work queue, which was allocated when the pool was
-//! built, so the check path still allocates nothing. Idle members sleep; waking one is a
-//! futex call inside rayon. Results are bit-identical for any thread count (the core cuts the
-//! work into fixed blocks and adds their partial sums in block order).
+//! built, so the check path still allocates nothing. Results are bit-identical for any thread
+//! count (the core cuts the work into fixed blocks and adds their partial sums in block order).
+//!
+//! The other members do not sleep in rayon between checks: each runs a keeper
+//! ([`keeper`], `[compute] keep_ready`) that spins while a check or a preparation runs and
+//! around each episode's expected next check, and parks otherwise.
+
+pub mod keeper;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+
+use keeper::{KeeperStats, Keepers, Schedule};
 
 /// Why the pool could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -19,20 +26,49 @@ pub struct ComputeError {
     cause: rayon::ThreadPoolBuildError,
 }
 
-/// The compute threads of one daemon.
+/// The pool and, when its members are kept ready, their keepers.
+#[derive(Debug)]
+struct Pool {
+    pool: rayon::ThreadPool,
+    keepers: Option<Arc<Keepers>>,
+}
+
+impl Drop for Pool {
+    fn drop(&mut self) {
+        // The keepers' jobs return, so rayon's threads can end with the pool.
+        if let Some(k) = &self.keepers {
+            k.stop();
+        }
+    }
+}
+
+/// The compute threads of one daemon; [`ComputePool::for_episode`] gives each episode its
+/// handle (the same threads, plus the episode's arrival schedule for the keepers).
 #[derive(Debug, Clone)]
 pub struct ComputePool {
-    pool: Option<Arc<rayon::ThreadPool>>,
+    pool: Option<Arc<Pool>>,
+    schedule: Option<Arc<Schedule>>,
+}
+
+/// Marks a computation as running for the keepers until dropped (a panic included).
+struct Running<'k>(&'k Keepers);
+
+impl Drop for Running<'_> {
+    fn drop(&mut self) {
+        self.0.end();
+    }
 }
 
 impl ComputePool {
     /// A pool of `threads` threads, the calling thread (the one that serves checks) among them;
-    /// none for one thread. When the calling thread already belongs to a pool (a second daemon
-    /// started on one thread, as tests do), all `threads` are new threads and each check is
-    /// handed to them (rayon's `install`: its job queue allocates a block every 63 checks).
-    pub fn new(threads: usize) -> Result<Self, ComputeError> {
+    /// none for one thread. With `keep_ready`, the other members run keepers ([`keeper`]).
+    /// When the calling thread already belongs to a pool (a second daemon started on one
+    /// thread, as tests do), all `threads` are new threads, each check is handed to them
+    /// (rayon's `install`: its job queue allocates a block every 63 checks) and none is kept
+    /// ready.
+    pub fn new(threads: usize, keep_ready: bool) -> Result<Self, ComputeError> {
         if threads <= 1 {
-            return Ok(Self { pool: None });
+            return Ok(Self { pool: None, schedule: None });
         }
         let build = |current: bool| {
             let builder =
@@ -42,16 +78,35 @@ impl ComputePool {
         let pool = match build(rayon::current_thread_index().is_none()) {
             Ok(pool) => {
                 warm_up();
-                pool
+                let keepers = keep_ready.then(|| {
+                    let keepers = Keepers::new();
+                    let k = keepers.clone();
+                    // Every member but this thread (member 0) runs its keeper until the pool goes.
+                    pool.spawn_broadcast(move |ctx| {
+                        if ctx.index() != 0 {
+                            k.keep();
+                        }
+                    });
+                    keepers
+                });
+                Pool { pool, keepers }
             }
-            Err(_) => build(false).map_err(|cause| ComputeError { threads, cause })?,
+            Err(_) => Pool { pool: build(false).map_err(|cause| ComputeError { threads, cause })?, keepers: None },
         };
-        Ok(Self { pool: Some(Arc::new(pool)) })
+        Ok(Self { pool: Some(Arc::new(pool)), schedule: None })
+    }
+
+    /// The handle of one episode: the same threads, and the episode's own arrival schedule,
+    /// learnt from its checks ([`ComputePool::run_check`]), so the keepers are spinning when
+    /// its next check is due. Called at BEGIN (allocates); dropping the handle forgets it.
+    pub fn for_episode(&self) -> Self {
+        let keepers = self.pool.as_ref().and_then(|p| p.keepers.as_ref());
+        Self { pool: self.pool.clone(), schedule: keepers.map(|k| k.schedule()) }
     }
 
     /// Number of threads a check may use.
     pub fn threads(&self) -> usize {
-        self.pool.as_ref().map_or(1, |p| p.current_num_threads())
+        self.pool.as_ref().map_or(1, |p| p.pool.current_num_threads())
     }
 
     /// Whether checks are split over several threads.
@@ -59,13 +114,33 @@ impl ComputePool {
         self.pool.is_some()
     }
 
+    /// What the keepers spent so far (all zero without them).
+    pub fn keeper_stats(&self) -> KeeperStats {
+        self.pool.as_ref().and_then(|p| p.keepers.as_ref()).map_or_else(KeeperStats::default, |k| k.stats())
+    }
+
     /// Runs `f` where the STAC kernels see this pool: directly when the calling thread is one of
     /// its members (the event-loop thread), else through `install`, or directly with no pool.
+    /// The keepers spin while it runs.
     pub fn run<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
-        match &self.pool {
-            Some(pool) if pool.current_thread_index().is_none() => pool.install(f),
-            _ => f(),
+        self.run_as(false, f)
+    }
+
+    /// [`ComputePool::run`] for an episode's check: its start also tells the keepers when this
+    /// episode's next check is due (its cadence, learnt from the interval since its last).
+    pub fn run_check<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.run_as(true, f)
+    }
+
+    fn run_as<R: Send>(&self, check: bool, f: impl FnOnce() -> R + Send) -> R {
+        let Some(p) = &self.pool else { return f() };
+        if p.pool.current_thread_index().is_none() {
+            return p.pool.install(f);
         }
+        let Some(k) = &p.keepers else { return f() };
+        k.begin(if check { self.schedule.as_deref() } else { None });
+        let _running = Running(k);
+        f()
     }
 }
 
@@ -95,23 +170,79 @@ mod tests {
 
     #[test]
     fn one_thread_builds_no_pool() {
-        let c = ComputePool::new(1).unwrap();
+        let c = ComputePool::new(1, true).unwrap();
         assert!(!c.parallel());
         assert_eq!(c.threads(), 1);
         assert_eq!(c.run(rayon::current_thread_index), None);
+        assert_eq!(c.keeper_stats(), KeeperStats::default());
     }
 
     #[test]
     fn the_building_thread_joins_the_pool() {
         std::thread::spawn(|| {
-            let c = ComputePool::new(2).unwrap();
+            let c = ComputePool::new(2, false).unwrap();
             assert_eq!(c.threads(), 2);
             // The calling thread is member 0: work runs here, not through install.
             assert_eq!(c.run(rayon::current_thread_index), Some(0));
             assert_eq!(c.run(rayon::current_num_threads), 2);
             // A second pool on the same thread falls back to threads of its own.
-            let d = ComputePool::new(3).unwrap();
+            let d = ComputePool::new(3, true).unwrap();
             assert_eq!(d.run(rayon::current_num_threads), 3);
+        })
+        .join()
+        .unwrap();
+    }
+
+    #[test]
+    fn kept_ready_members_take_work_and_learn_a_cadence() {
+        std::thread::spawn(|| {
+            let pool = ComputePool::new(2, true).unwrap();
+            let episode = pool.for_episode();
+            // Checks 5 ms apart until a window opened before one (how soon depends on the
+            // machine's load: a keeper descheduled while spinning backs off for a second).
+            for _ in 0..400 {
+                // The second half runs on the other member (the first waits for it to): a
+                // keeper, spinning or unparked by the check, takes it.
+                let taken = AtomicBool::new(false);
+                let other = episode.run_check(|| {
+                    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+                    rayon::join(
+                        || {
+                            while !taken.load(Ordering::Acquire) && std::time::Instant::now() < deadline {
+                                std::hint::spin_loop();
+                            }
+                        },
+                        || {
+                            taken.store(true, Ordering::Release);
+                            rayon::current_thread_index()
+                        },
+                    )
+                    .1
+                });
+                assert_eq!(other, Some(1));
+                if pool.keeper_stats().windows > 0 {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            let stats = pool.keeper_stats();
+            assert!(stats.windows > 0 && stats.spin_ns > 0, "{stats:?}");
+        })
+        .join()
+        .unwrap();
+    }
+
+    #[test]
+    fn a_dropped_pool_stops_its_keepers() {
+        std::thread::spawn(|| {
+            let pool = ComputePool::new(3, true).unwrap();
+            let keepers = pool.pool.as_ref().and_then(|p| p.keepers.clone()).unwrap();
+            drop(pool);
+            // The keepers left their loops: nothing spins any more.
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            let before = keepers.stats().spin_ns;
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            assert_eq!(keepers.stats().spin_ns, before);
         })
         .join()
         .unwrap();

@@ -263,11 +263,15 @@ pub struct ComputeConfig {
     /// Whether the loop, when it finds nothing to serve, precomputes what each episode's next
     /// check needs from its last batch alone (shorter checks, some more CPU per check).
     pub precompute: bool,
+    /// With `threads > 1`: whether the other threads are kept ready for a check (spinning
+    /// while one runs and around each episode's expected next check, parked otherwise:
+    /// `crate::compute::keeper`) instead of sleeping in rayon between parallel sections.
+    pub keep_ready: bool,
 }
 
 impl Default for ComputeConfig {
     fn default() -> Self {
-        ComputeConfig { threads: 1, precompute: true }
+        ComputeConfig { threads: 1, precompute: true, keep_ready: true }
     }
 }
 
@@ -688,5 +692,7 @@ mod tests {
         assert!(DaemonConfig::default().compute.precompute);
         assert!(!DaemonConfig::parse("[compute]\nprecompute = false", "f.toml").unwrap().compute.precompute);
         assert_eq!(DaemonConfig::parse("[compute]\nthreads = 2", "f.toml").unwrap().compute.threads, 2);
+        assert!(DaemonConfig::default().compute.keep_ready);
+        assert!(!DaemonConfig::parse("[compute]\nkeep_ready = false", "f.toml").unwrap().compute.keep_ready);
     }
 }

@@ -138,7 +138,7 @@ impl EpisodeState {
                 ws.set_parallel(false);
                 ws
             },
-            compute: ComputePool::new(1).expect("one thread needs no pool"),
+            compute: ComputePool::new(1, false).expect("one thread needs no pool"),
             geometry,
             batch,
             scalar_count,
@@ -160,10 +160,10 @@ impl EpisodeState {
         }
     }
 
-    /// Computes this episode's distances on `compute`'s threads (a clone of the pool handle:
-    /// done at BEGIN, it allocates nothing per check).
+    /// Computes this episode's distances on `compute`'s threads (the pool's handle for this
+    /// episode, with its arrival schedule: done at BEGIN, it allocates nothing per check).
     pub fn set_compute(&mut self, compute: &ComputePool) {
-        self.compute = compute.clone();
+        self.compute = compute.for_episode();
         self.workspace.set_parallel(compute.parallel());
     }
 
@@ -237,7 +237,7 @@ impl EpisodeState {
             // only the terms that need this batch remain; the bits are the same either way.
             let d = self
                 .compute
-                .run(|| {
+                .run_check(|| {
                     if workspace.is_prepared() {
                         workspace.distances_from_prepared(curr, settings)
                     } else {

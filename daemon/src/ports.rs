@@ -12,6 +12,12 @@ use sentinel_core::wire::{CheckHeader, ControlRequest, ControlResponse, FrameHea
 
 use crate::config::DaemonConfig;
 
+/// Responses of `<prefix>/vlm` (VLM answers, STATUS_DETAIL) preallocated by the daemon: at
+/// most this many can be unread by their clients at once; a further request then goes
+/// unanswered (logged) until one is read or its client has gone (`docs/sentineld.md`, "Known
+/// limits").
+pub const VLM_RESPONSE_POOL: usize = 64;
+
 /// Every port the event loop serves.
 pub struct Ports {
     /// The daemon's node.
@@ -157,6 +163,12 @@ impl Ports {
             .server_builder()
             .initial_max_slice_len(64 * 1024)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            // iceoryx2 would preallocate responses for every client's every buffered answer
+            // (thousands), and each client that leaves costs a scan of them in every one of
+            // the 255 segments a growing slice may use: milliseconds of the event loop per
+            // `sentinel status`. The daemon answers one request at a time and clients read
+            // their answer at once, so a small pool serves them (docs/sentineld.md, limits).
+            .override_response_preallocation(|n| n.min(VLM_RESPONSE_POOL))
             .create()
             .map_err(ipc_err("vlm server"))?;
         let wake = wake_service.listener_builder().create().map_err(ipc_err("wake-up listener"))?;

@@ -274,6 +274,9 @@ pub fn run_config(cfg: &DemoConfig) -> Result<DemoOutcome> {
     json["band"] = band_json(&scored, band.as_ref());
     report::print(&json, &scored, &calibration);
     report::plots(&cfg.out.join("plots"), &scored, &calibration)?;
+    for note in report::rerun_files(&cfg.out.join("plots"), &test_dirs, &cal_path) {
+        println!("rerun: {note}");
+    }
     strips.note_missing();
     let json_path = cfg.out.join("demo.json");
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)? + "\n")?;

@@ -17,7 +17,26 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     let vlm_config = out.path().join("vlm.toml");
     let config = format!("{}[task]\nschedule = {{ fractions = [0.25] }}\nmax_frames = 8\n", provider.provider_toml());
     std::fs::write(&vlm_config, config).unwrap();
-    let output = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"))
+    // The demo writes one .rrd per split with the repository's .venv (rerun-sdk and the
+    // package: scripts/test-python.sh), when it has them; test-all.sh requires it.
+    let venv_python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    let with_viewer = Command::new(&venv_python)
+        .args(["-c", "import rerun, sentinel.view"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !with_viewer {
+        assert!(
+            std::env::var_os("SENTINEL_REQUIRE_PYTHON").is_none(),
+            "{} cannot import rerun and sentinel.view (scripts/test-python.sh --install-only)",
+            venv_python.display()
+        );
+        println!("skipped: the .rrd files ({} lacks rerun-sdk or the package)", venv_python.display());
+    }
+    let mut demo = Command::new(env!("CARGO_BIN_EXE_sentinel-sim"));
+    if with_viewer {
+        demo.env("SENTINEL_PYTHON", &venv_python);
+    }
+    let output = demo
         .args(["demo", "--calibration", "2", "--delta", "0.5", "--test", "1", "--batch", "16", "--out"])
         .arg(out.path())
         .arg("--json")
@@ -108,6 +127,13 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     assert!(episode.executed.is_some(), "executed chunks are recorded");
     assert!(out.path().join("calibration.toml").exists());
     assert!(out.path().join("plots/stac_mmd.png").exists());
+    if with_viewer {
+        for split in ["in_distribution", "large_object", "stuck_object", "moved_goal"] {
+            let rrd = out.path().join(format!("plots/{split}.rrd"));
+            let size = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+            assert!(size > 0, "no {} (stdout:\n{stdout})", rrd.display());
+        }
+    }
     // The stuck object and the moved goal are never reached: those episodes ran past 5 s, the
     // model was asked, its answer is recorded and the vlm row counts them as caught.
     let answered = provider.counters.answered.load(Ordering::Relaxed);

@@ -8,12 +8,11 @@
 mod board;
 mod ui;
 
+use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::*;
-use sentinel_core::wire::{Event, ServiceNames};
+use sentinel_client::EventSubscriber;
 
 pub use board::{Board, SortKey, render_text};
 
@@ -37,38 +36,25 @@ pub struct Args {
     pub filter: String,
 }
 
-/// The subscriber of `<prefix>/events` and its node.
+/// The subscriber of `<prefix>/events` (`sentinel_client::EventSubscriber`, which the Python
+/// `sentinel.EventStream` wraps too).
 pub struct EventStream {
-    _node: Node<ipc::Service>,
-    subscriber: Subscriber<ipc::Service, Event, ()>,
+    subscriber: RefCell<EventSubscriber>,
 }
 
 impl EventStream {
     /// Opens the daemon's event service (the daemon creates it; none: the daemon is not running,
     /// or runs with `[events] enabled = false`).
     pub fn open(prefix: &str) -> Result<EventStream> {
-        let names = ServiceNames::new(prefix)?;
-        let node = NodeBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
-        let name = ServiceName::new(&names.events()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let service = node.service_builder(&name).publish_subscribe::<Event>().open().map_err(|e| {
-            anyhow::anyhow!(
-                "cannot open {} ({e:?}): is sentineld running with this prefix and [events] enabled?",
-                names.events()
-            )
-        })?;
-        let subscriber =
-            service.subscriber_builder().create().map_err(|e| anyhow::anyhow!("events subscriber: {e:?}"))?;
-        Ok(EventStream { _node: node, subscriber })
+        Ok(EventStream { subscriber: RefCell::new(EventSubscriber::open(prefix)?) })
     }
 
     /// Folds every waiting event into `board`; returns how many.
     pub fn drain(&self, board: &mut Board) -> Result<usize> {
+        let mut subscriber = self.subscriber.borrow_mut();
         let mut n = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(|e| anyhow::anyhow!("receiving events: {e:?}"))? {
-            board.apply(sample.payload());
+        while let Some(event) = subscriber.receive()? {
+            board.apply(&event);
             n += 1;
         }
         Ok(n)

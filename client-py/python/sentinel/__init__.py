@@ -17,6 +17,9 @@ Online (a running ``sentineld``)::
 Asynchronous: ``ep.submit(buf)`` returns once the query is published; execute the chunk, then
 ``ep.verdict()`` (or the next ``submit``) gives its verdict.
 
+Observing (``sentinel.EventStream(prefix)``): the daemon's events, one dict each, polled without
+blocking (docs/python-client.md). ``python -m sentinel.view`` shows episodes in Rerun.
+
 Offline (no daemon): `stac` for one pair of batches, `score_episode` for a recorded episode.
 """
 
@@ -32,7 +35,7 @@ from ._client import (
     daemon_status,
     status_detail,
 )
-from ._native import PROTOCOL_VERSION, __version__
+from ._native import PROTOCOL_VERSION, EventStream, __version__
 from ._offline import EpisodeScores, StacDistances, score_episode, stac
 from .errors import (
     EpisodeEnded,
@@ -49,6 +52,7 @@ __all__ = [
     "connect",
     "daemon_status",
     "status_detail",
+    "EventStream",
     "StatusDetail",
     "CalibratedTask",
     "RejectedCalibration",

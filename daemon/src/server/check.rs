@@ -149,23 +149,20 @@ impl Daemon {
         if let Err(e) = active.send_copy(verdict) {
             tracing::warn!(error = ?e, "cannot answer a check");
         }
-        // The observation stream, after the answer so the client never waits for it.
-        if !resend {
-            let task = episode.as_deref().map_or("", |e| e.task.as_str());
-            crate::events::publish_check(&mut self.events, header.episode_id, task, &verdict);
-        }
-        if fresh
-            && let Some(episode) = episode.as_deref()
-            && let Some(answer) = episode.vlm.as_ref().and_then(|link| link.new_answer(&verdict))
-        {
-            crate::events::publish_vlm_answer(&mut self.events, episode, header.query_index, &answer);
-        }
         let Some(episode) = episode else {
-            return; // unknown episode: nobody to wake but the sender, who polls on its slice
+            // Unknown episode: nobody to wake but the sender, who polls on its slice.
+            if !resend {
+                crate::events::publish_check(&mut self.events, header.episode_id, "", &verdict);
+            }
+            return;
         };
         let client_id = episode.client;
         if matches!(&result, Err(r) if r.code == ErrorCode::NotOwner) {
-            return; // the owner asked nothing; the sender polls on its request
+            // The owner asked nothing; the sender polls on its request.
+            if !resend {
+                crate::events::publish_check(&mut self.events, header.episode_id, &episode.task, &verdict);
+            }
+            return;
         }
         if fresh {
             episode.remember_verdict(&verdict);
@@ -186,7 +183,17 @@ impl Daemon {
         } else {
             drop(active);
         }
-        self.notify_client(client_id);
+        // Through the field, not `notify_client`: `episode` still borrows `self.episodes`.
+        if let Some(n) = self.clients.get(&client_id).and_then(|c| c.notifier.as_ref()) {
+            let _ = n.notify();
+        }
+        // The observation stream, after the answer and the wake-up, so the client never waits for it.
+        if !resend {
+            crate::events::publish_check(&mut self.events, header.episode_id, &episode.task, &verdict);
+        }
+        if fresh && let Some(answer) = episode.vlm.as_ref().and_then(|link| link.new_answer(&verdict)) {
+            crate::events::publish_vlm_answer(&mut self.events, episode, header.query_index, &answer);
+        }
         tracing::trace!(
             compute_us = verdict.compute_us,
             total_us = start.elapsed().as_secs_f64() * 1e6,

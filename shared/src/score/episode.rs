@@ -10,7 +10,7 @@ use serde::Serialize;
 
 use super::{CumulativeScores, Detector, PreviousExecuted, QueryValues};
 use crate::episode::Episode;
-use crate::stac::{ChunkBatch, GeometryError, OverlapGeometry, StacError, StacSettings, StacWorkspace};
+use crate::stac::{ChunkBatch, GeometryError, OverlapGeometry, StacDistances, StacError, StacSettings, StacWorkspace};
 
 /// How an episode is scored.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -81,7 +81,9 @@ pub enum ScoreError {
 /// geometry and batch size stay the same.
 #[derive(Debug, Default)]
 pub struct EpisodeScorer {
-    workspace: Option<StacWorkspace>,
+    /// STAC workspaces of the last episode's geometry and batch size, one per thread that
+    /// computed its queries.
+    workspaces: Vec<StacWorkspace>,
     /// Whether each query is computed on one thread (see [`EpisodeScorer::set_serial`]).
     serial: bool,
     perm_prev: Vec<usize>,
@@ -93,8 +95,9 @@ pub struct EpisodeScorer {
 /// `RAYON_NUM_THREADS`, unless called inside a pool's `install`), with one [`EpisodeScorer`]
 /// per worker task, and returns the results in input order. `progress(done)` is called after
 /// each item, from whichever thread finished it, with the number finished so far. With at
-/// least as many items as threads each query runs on one thread (the episodes keep the pool
-/// busy); otherwise queries are split too. Results do not depend on the number of threads.
+/// least as many items as threads each episode runs on one thread (the episodes keep the pool
+/// busy); otherwise each episode's queries are shared out over the pool too (see
+/// [`EpisodeScorer::set_serial`]). Results do not depend on the number of threads.
 pub fn score_many<T: Sync, R: Send>(
     items: &[T],
     score: impl Fn(&mut EpisodeScorer, &T) -> R + Sync + Send,
@@ -145,13 +148,70 @@ impl EpisodeScorer {
         Self::default()
     }
 
-    /// Computes each query on the calling thread alone (`true`) rather than split over the
-    /// current rayon pool (the default). The scores are bit-identical either way.
+    /// Computes every query on the calling thread (`true`) rather than on the current rayon
+    /// pool (the default: with at least as many queries as threads, whole queries are shared
+    /// out, a few consecutive ones per task; with fewer, each query is split). The scores are
+    /// bit-identical either way.
     pub fn set_serial(&mut self, serial: bool) {
         self.serial = serial;
-        if let Some(ws) = self.workspace.as_mut() {
-            ws.set_parallel(!serial);
+    }
+
+    /// The STAC distances of queries `1..Q` (entry `q - 1` for query `q`), of the samples
+    /// `rows[q]` when sub-sampling. On a pool of several threads with at least as many queries
+    /// as threads, each query is computed whole on one thread, consecutive queries in tasks
+    /// of a few, so a query never waits for another thread: splitting one query of a small
+    /// shape over the pool joins threads a dozen times per query, and each join waits for a
+    /// worker to wake (at pusht, about 500 waits per episode, which cost more wall time than
+    /// the second core saved). The first failing query's error is returned.
+    fn all_distances(
+        &mut self,
+        episode: &Episode,
+        geometry: &OverlapGeometry,
+        b: usize,
+        rows: Option<&[(Vec<usize>, Vec<usize>)]>,
+        settings: &StacSettings,
+    ) -> Result<Vec<StacDistances>, ScoreError> {
+        use rayon::prelude::*;
+        let stored = episode.batch;
+        let pairs = episode.queries.saturating_sub(1);
+        let threads = if self.serial { 1 } else { rayon::current_num_threads() };
+        let mut spare = std::mem::take(&mut self.workspaces);
+        spare.retain(|w| w.geometry() == geometry && w.max_batch() == b);
+        let batch =
+            |q: usize| ChunkBatch::new(episode.query_batch(q), stored, geometry).expect("episode shape checked");
+        let one = |ws: &mut StacWorkspace, q: usize| {
+            match rows {
+                Some(rows) => ws.distances_of_rows(batch(q - 1), &rows[q].0, batch(q), &rows[q].1, settings),
+                None => ws.distances(batch(q - 1), batch(q), settings),
+            }
+            .map_err(|source| ScoreError::Stac { query: q, source })
+        };
+        if threads == 1 || pairs < threads {
+            let mut ws = spare.pop().unwrap_or_else(|| StacWorkspace::new(geometry.clone(), b));
+            ws.set_parallel(threads > 1);
+            let out = (1..=pairs).map(|q| one(&mut ws, q)).collect();
+            spare.push(ws);
+            self.workspaces = spare;
+            return out;
         }
+        // About four tasks per thread: a thread that loses its core to another process takes
+        // fewer of them.
+        let per_task = pairs.div_ceil(4 * threads);
+        let starts: Vec<usize> = (1..=pairs).step_by(per_task).collect();
+        let spare = std::sync::Mutex::new(spare);
+        let parts: Vec<Vec<Result<StacDistances, ScoreError>>> = starts
+            .par_iter()
+            .map(|&first| {
+                let taken = spare.lock().expect("no panics while held").pop();
+                let mut ws = taken.unwrap_or_else(|| StacWorkspace::new(geometry.clone(), b));
+                ws.set_parallel(false);
+                let part = (first..(first + per_task).min(pairs + 1)).map(|q| one(&mut ws, q)).collect();
+                spare.lock().expect("no panics while held").push(ws);
+                part
+            })
+            .collect();
+        self.workspaces = spare.into_inner().expect("no panics while held");
+        parts.into_iter().flatten().collect()
     }
 
     /// Scores every query of `episode`.
@@ -167,13 +227,6 @@ impl EpisodeScorer {
             return Err(ScoreError::Samples { requested: b, stored });
         }
         let subsample = b < stored;
-        let reuse = self.workspace.as_ref().is_some_and(|w| *w.geometry() == geometry && w.max_batch() == b);
-        if !reuse {
-            let mut ws = StacWorkspace::new(geometry.clone(), b);
-            ws.set_parallel(!self.serial);
-            self.workspace = Some(ws);
-        }
-        let ws = self.workspace.as_mut().expect("just created");
         let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
         self.perm_prev.clear();
         self.perm_prev.extend(0..stored);
@@ -182,6 +235,24 @@ impl EpisodeScorer {
         let chunk = geometry.chunk_len();
 
         let q_count = episode.queries;
+        // The sub-sampling draws first, in query order (each draw continues the seeded stream),
+        // so the queries' distances can then be computed in any order.
+        let rows: Option<Vec<(Vec<usize>, Vec<usize>)>> = subsample.then(|| {
+            (0..q_count)
+                .map(|q| {
+                    let prev = if q > 0 {
+                        draw(&mut rng, &mut self.perm_prev, b);
+                        self.perm_prev[..b].to_vec()
+                    } else {
+                        Vec::new()
+                    };
+                    draw(&mut rng, &mut self.perm_curr, b);
+                    (prev, self.perm_curr[..b].to_vec())
+                })
+                .collect()
+        });
+        let distances = self.all_distances(episode, &geometry, b, rows.as_deref(), &options.settings)?;
+
         // The slots [`QueryValues`] computes for this episode, each with its detector.
         let mut detectors = vec![Detector::StacMmd, Detector::StacKlForward, Detector::StacKlReverse];
         if episode.executed.is_some() {
@@ -195,48 +266,28 @@ impl EpisodeScorer {
         let mut cumulative = CumulativeScores::new();
         let mut gamma = Vec::with_capacity(q_count);
         let mut bandwidth = Vec::with_capacity(q_count);
-        let mut rows = subsample.then(|| Vec::with_capacity(q_count));
 
         for q in 0..q_count {
             let curr_all = ChunkBatch::new(episode.query_batch(q), stored, &geometry).expect("episode shape checked");
-            let mut distances = None;
-            let mut prev_rows: &[usize] = &[];
-            if q > 0 {
-                let prev_all =
-                    ChunkBatch::new(episode.query_batch(q - 1), stored, &geometry).expect("episode shape checked");
-                let d = if subsample {
-                    draw(&mut rng, &mut self.perm_prev, b);
-                    draw(&mut rng, &mut self.perm_curr, b);
-                    prev_rows = &self.perm_prev[..b];
-                    ws.distances_of_rows(prev_all, prev_rows, curr_all, &self.perm_curr[..b], &options.settings)
-                } else {
-                    ws.distances(prev_all, curr_all, &options.settings)
-                }
-                .map_err(|source| ScoreError::Stac { query: q, source })?;
-                distances = Some(d);
-            } else if subsample {
-                draw(&mut rng, &mut self.perm_curr, b);
-            }
             // The baselines see the same current samples as STAC.
-            let curr = if subsample {
-                self.gathered.clear();
-                for &r in &self.perm_curr[..b] {
-                    self.gathered.extend_from_slice(curr_all.chunk(r));
+            let curr = match &rows {
+                Some(rows) => {
+                    self.gathered.clear();
+                    for &r in &rows[q].1 {
+                        self.gathered.extend_from_slice(curr_all.chunk(r));
+                    }
+                    ChunkBatch::new(&self.gathered, b, &geometry).expect("gathered b chunks")
                 }
-                ChunkBatch::new(&self.gathered, b, &geometry).expect("gathered b chunks")
-            } else {
-                curr_all
+                None => curr_all,
             };
-            if let Some(rows) = rows.as_mut() {
-                rows.push((prev_rows.to_vec(), self.perm_curr[..b].to_vec()));
-            }
             let previous_executed = match q.checked_sub(1).and_then(|p| episode.executed_chunk(p)) {
                 Some(chunk) => PreviousExecuted::Chunk(chunk),
                 None if episode.executed.is_some() => PreviousExecuted::NoneYet, // query 0
                 None => PreviousExecuted::NotSent,
             };
             let scalars = (0..meta.scalars.len()).map(|s| episode.scalar(q, s).map_or(0.0, f64::from));
-            let query = QueryValues::compute(&geometry, curr, distances.as_ref(), previous_executed, scalars);
+            let d = q.checked_sub(1).map(|p| &distances[p]);
+            let query = QueryValues::compute(&geometry, curr, d, previous_executed, scalars);
             debug_assert_eq!(query.mask, slots.iter().fold(0, |m, s| m | (1 << s)), "query {q}'s slots");
             cumulative.add(&query);
             gamma.push(query.gamma);
@@ -316,6 +367,37 @@ mod tests {
                     assert_eq!(g.unwrap(), *w, "{threads} threads");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn one_episode_shared_out_by_queries_scores_the_same_bits_and_names_the_first_bad_query() {
+        // One episode, more queries than threads: whole queries per task, each on its own
+        // workspace; with sub-sampling (the draws made in query order first) and without.
+        let ep = episode(9, 40);
+        for opts in [ScoreOptions::default(), ScoreOptions { samples: Some(30), seed: 5, ..Default::default() }] {
+            let mut serial = EpisodeScorer::new();
+            serial.set_serial(true);
+            let want = serial.score(&ep, &opts).unwrap();
+            for threads in [1, 2, 3, 8] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut scorer = EpisodeScorer::new();
+                // Twice: the second time on the workspaces kept from the first.
+                for _ in 0..2 {
+                    assert_eq!(pool.install(|| scorer.score(&ep, &opts)).unwrap(), want, "{threads} threads");
+                }
+            }
+        }
+        // Bad values in batches 4 and 7: query 4 (the first with batch 4 in it) is named, on
+        // any number of threads.
+        let mut bad = ep.clone();
+        let per_query = 40 * 8;
+        bad.actions[4 * per_query + 3] = f32::NAN;
+        bad.actions[7 * per_query + 3] = f32::NAN;
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let err = pool.install(|| EpisodeScorer::new().score(&bad, &ScoreOptions::default())).unwrap_err();
+            assert!(matches!(err, ScoreError::Stac { query: 4, .. }), "{threads} threads: {err}");
         }
     }
 

@@ -96,6 +96,52 @@ pub(crate) fn dual_exp_row_no_cols(d: &[f32], a: f32, b: f32, shift: f32) -> (f6
     }
 }
 
+/// `sum_l v[l]` in float64 by halves (lanes `l` and `l + L/2` first): a tree of `log2 L`
+/// vector adds instead of `L` dependent scalar ones, run once per row.
+#[inline(always)]
+fn lane_sum<const L: usize>(v: &[f32; L]) -> f64 {
+    let mut w = [0.0f64; L];
+    for l in 0..L / 2 {
+        w[l] = v[l] as f64 + v[l + L / 2] as f64;
+    }
+    let mut half = L / 2;
+    while half > 1 {
+        half /= 2;
+        for l in 0..half {
+            w[l] += w[l + half];
+        }
+    }
+    w[0]
+}
+
+/// One vector of [`dual_exp_row`]: both kernels of `L` distances into the lane sums and
+/// the KDE one into `cols`. The first `skip` lanes were summed already (the ragged end's
+/// overlap): they take an infinite distance, whose kernel value 2^-125 is negligible like every
+/// underflowing term, and add nothing to their column. `skip` is 0 but for a row's last vector,
+/// where the compiler's copy of this body for a constant 0 has no selects.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn dual_exp_body<const L: usize>(
+    d: &[f32],
+    cols: &mut [f32],
+    skip: usize,
+    a: f32,
+    b: f32,
+    bs: f32,
+    sa: &mut [f32; L],
+    sb: &mut [f32; L],
+) {
+    let (d, cols) = (&d[..L], &mut cols[..L]);
+    for l in 0..L {
+        let x = if l < skip { f32::INFINITY } else { d[l] };
+        let ea = exp2_neg(a * x);
+        let eb = exp2_neg(b.mul_add(x, bs));
+        sa[l] += ea;
+        sb[l] += eb;
+        cols[l] += if l < skip { 0.0 } else { eb };
+    }
+}
+
 #[inline(always)]
 fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
     d: &[f32],
@@ -119,35 +165,31 @@ fn dual_exp_row_lanes<const L: usize, const COLS: bool>(
             sa[0] += exp2_neg(a * v);
             sb[0] += exp2_neg(b.mul_add(v, bs));
         }
-        return (sa.iter().map(|&v| v as f64).sum(), sb.iter().map(|&v| v as f64).sum());
+        return (lane_sum(&sa), lane_sum(&sb));
     }
     let cols = &mut cols[..d.len()];
-    let mut body = |dch: &[f32], cch: &mut [f32]| {
-        for l in 0..L {
-            let ea = exp2_neg(a * dch[l]);
-            let eb = exp2_neg(b.mul_add(dch[l], bs));
-            sa[l] += ea;
-            sb[l] += eb;
-            cch[l] += eb;
-        }
-    };
     let mut dc = d.chunks_exact(L);
     let mut cc = cols.chunks_exact_mut(L);
     for (dch, cch) in (&mut dc).zip(&mut cc) {
-        body(dch, cch);
+        dual_exp_body::<L>(dch, cch, 0, a, b, bs, &mut sa, &mut sb);
     }
-    // The ragged tail runs through the same vector body, padded with infinite distances:
-    // their kernel values are 2^-125, negligible like every underflowing term.
-    let (dt, ct) = (dc.remainder(), cc.into_remainder());
-    if !dt.is_empty() {
-        let mut dpad = [f32::INFINITY; L];
-        let mut cpad = [0.0f32; L];
-        dpad[..dt.len()].copy_from_slice(dt);
-        cpad[..dt.len()].copy_from_slice(ct);
-        body(&dpad, &mut cpad);
-        ct.copy_from_slice(&cpad[..dt.len()]);
+    let rest = dc.remainder().len();
+    if rest > 0 {
+        let len = d.len();
+        if len >= L {
+            // The ragged end as the row's last L values, the first L - rest already summed:
+            // one more vector body, no copies.
+            dual_exp_body::<L>(&d[len - L..], &mut cols[len - L..], L - rest, a, b, bs, &mut sa, &mut sb);
+        } else {
+            // A row shorter than a vector, padded with infinite distances.
+            let (mut dpad, mut cpad) = ([f32::INFINITY; L], [0.0f32; L]);
+            dpad[..len].copy_from_slice(d);
+            cpad[..len].copy_from_slice(cols);
+            dual_exp_body::<L>(&dpad, &mut cpad, 0, a, b, bs, &mut sa, &mut sb);
+            cols.copy_from_slice(&cpad[..len]);
+        }
     }
-    (sa.iter().map(|&v| v as f64).sum(), sb.iter().map(|&v| v as f64).sum())
+    (lane_sum(&sa), lane_sum(&sb))
 }
 
 /// Adds `2^(b (d[j] - shifts[j]))` to `cols[j]` (`b` a base-2 scale): the column half of a
@@ -291,6 +333,27 @@ mod tests {
         assert!((sb - wb).abs() < 1e-5 * wb);
         assert!((cols[3] as f64 - 1.0 - (-0.25 * (d[3] as f64 - 1.0)).exp()).abs() < 1e-6);
     }
+
+    #[test]
+    fn dual_exp_row_ragged_ends_count_every_value_once() {
+        // Rows shorter than a vector (padded), whole vectors, and ragged ends (the overlapped
+        // last vector): every row sum and every column gets each value exactly once.
+        for len in [1usize, 5, 8, 15, 16, 17, 24, 31, 33, 37, 64, 70] {
+            let d: Vec<f32> = (0..len).map(|i| (i as f32 * 0.61) % 7.0).collect();
+            let mut cols: Vec<f32> = (0..len).map(|j| 0.5 + j as f32).collect();
+            let (sa, sb) = dual_exp_row(&d, log2_scale(0.3), log2_scale(0.7), 0.0, &mut cols);
+            let wa: f64 = d.iter().map(|&v| (-0.3 * v as f64).exp()).sum();
+            let wb: f64 = d.iter().map(|&v| (-0.7 * v as f64).exp()).sum();
+            assert!((sa - wa).abs() < 1e-6 * wa, "len {len}: {sa} vs {wa}");
+            assert!((sb - wb).abs() < 1e-6 * wb, "len {len}: {sb} vs {wb}");
+            for (j, &c) in cols.iter().enumerate() {
+                let want = 0.5 + j as f64 + (-0.7 * d[j] as f64).exp();
+                assert!((c as f64 - want).abs() < 1e-6 * want, "len {len}, column {j}: {c} vs {want}");
+            }
+            let (na, nb) = dual_exp_row_no_cols(&d, log2_scale(0.3), log2_scale(0.7), 0.0);
+            assert!((na - wa).abs() < 1e-6 * wa && (nb - wb).abs() < 1e-6 * wb, "len {len}, no columns");
+        }
+    }
 }
 
 /// Counts of one pass of [`window_filter`].
@@ -312,8 +375,14 @@ pub(crate) fn window_filter(values: &[f32], lo: u32, hi: u32, out: &mut [u32], c
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked above).
-            unsafe { window_filter_avx512(values, lo, hi, out, counts) };
+            // Where a compressing store to memory is slow (AMD Zen 4 microcodes
+            // `vpcompressd m512{k}`), compress in a register and store all 16 lanes, which needs
+            // 16 spare slots in `out`; elsewhere the compressing store is the faster of the two
+            // (it writes only the kept lanes, so fewer stores split a cache line).
+            let via_register = compress_store_is_slow() && out.len() >= counts.inside + values.len() + 16;
+            // SAFETY: the CPU supports AVX-512F (checked above); `out` has room for every value
+            // this pass can keep (callers size it so), and 16 spare slots when `via_register`.
+            unsafe { window_filter_avx512(values, lo, hi, out, counts, via_register) };
             return;
         }
         if std::arch::is_x86_feature_detected!("avx2")
@@ -400,27 +469,66 @@ fn window_filter_scalar(values: &[f32], lo: u32, hi: u32, out: &mut [u32], count
     }
 }
 
+/// Whether this CPU's compressing store to memory is slow: AMD's (Zen 4 runs
+/// `vpcompressd m512{k}` as microcode, far slower than the register form and a store; Intel's
+/// Ice Lake runs it at about the register form's rate). Read once.
+#[cfg(target_arch = "x86_64")]
+fn compress_store_is_slow() -> bool {
+    static AMD: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AMD.get_or_init(|| {
+        let id = std::arch::x86_64::__cpuid(0);
+        // The vendor string "AuthenticAMD" in EBX, EDX, ECX.
+        (id.ebx, id.edx, id.ecx) == (0x6874_7541, 0x6974_6e65, 0x444d_4163)
+    })
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn window_filter_avx512(values: &[f32], lo: u32, hi: u32, out: &mut [u32], counts: &mut WindowCounts) {
+unsafe fn window_filter_avx512(
+    values: &[f32],
+    lo: u32,
+    hi: u32,
+    out: &mut [u32],
+    counts: &mut WindowCounts,
+    via_register: bool,
+) {
     use std::arch::x86_64::*;
     let (vlo, vhi, zero) = (_mm512_set1_epi32(lo as i32), _mm512_set1_epi32(hi as i32), _mm512_setzero_si512());
-    let mut chunks = values.chunks_exact(16);
-    for ch in &mut chunks {
-        // SAFETY: `ch` holds 16 floats; `out` has room for every value (callers size it so),
-        // so the compressed store of at most 16 lanes at `inside` stays in bounds.
-        unsafe {
-            let v = _mm512_loadu_si512(ch.as_ptr().cast());
-            let z = _mm512_cmpeq_epu32_mask(v, zero);
-            let b = _mm512_cmplt_epu32_mask(v, vlo) & !z;
-            let w = _mm512_cmpge_epu32_mask(v, vlo) & _mm512_cmple_epu32_mask(v, vhi);
-            _mm512_mask_compressstoreu_epi32(out.as_mut_ptr().add(counts.inside).cast(), w, v);
+    // One vector of the pass: the lanes of `live` are values, the others are not counted.
+    macro_rules! pass {
+        ($v:expr, $live:expr) => {{
+            let (v, live): (__m512i, __mmask16) = ($v, $live);
+            let z = _mm512_mask_cmpeq_epu32_mask(live, v, zero);
+            let b = _mm512_mask_cmplt_epu32_mask(live, v, vlo) & !z;
+            let w = _mm512_mask_cmpge_epu32_mask(live, v, vlo) & _mm512_cmple_epu32_mask(v, vhi);
+            if via_register {
+                // SAFETY: the caller checked that `out` has 16 lanes of room at `inside` (at
+                // most one past every value seen so far).
+                unsafe {
+                    _mm512_storeu_si512(out.as_mut_ptr().add(counts.inside).cast(), _mm512_maskz_compress_epi32(w, v))
+                };
+            } else {
+                // SAFETY: `out` has room for every value kept, so the store of the kept lanes
+                // at `inside` stays in bounds.
+                unsafe { _mm512_mask_compressstoreu_epi32(out.as_mut_ptr().add(counts.inside).cast(), w, v) };
+            }
             counts.zeros += z.count_ones() as usize;
             counts.below += b.count_ones() as usize;
             counts.inside += w.count_ones() as usize;
-        }
+        }};
     }
-    window_filter_scalar(chunks.remainder(), lo, hi, out, counts);
+    let mut chunks = values.chunks_exact(16);
+    for ch in &mut chunks {
+        // SAFETY: `ch` holds 16 floats.
+        pass!(unsafe { _mm512_loadu_si512(ch.as_ptr().cast()) }, u16::MAX);
+    }
+    let rest = chunks.remainder();
+    if !rest.is_empty() {
+        // The ragged end by a masked load (lanes past the end are not read), not value by value.
+        let live = (1u16 << rest.len()) - 1;
+        // SAFETY: only the `rest.len()` lanes of `live` are read, all inside `rest`.
+        pass!(unsafe { _mm512_maskz_loadu_epi32(live, rest.as_ptr().cast()) }, live);
+    }
 }
 
 #[cfg(test)]

@@ -25,8 +25,9 @@ impl PairMedian {
     pub(crate) fn new(max_points: usize) -> Self {
         let pairs = max_points * max_points.saturating_sub(1) / 2;
         // The sample's count varies around SAMPLES (random gaps); twice that is never reached in
-        // practice and caps it. 8 spare slots: the AVX2 filter stores whole 8-lane registers.
-        Self { sample: Vec::with_capacity(2 * SAMPLES), window: vec![0; pairs + 8] }
+        // practice and caps it. 16 spare slots: the vector filters store whole registers (8
+        // lanes with AVX2, 16 with AVX-512).
+        Self { sample: Vec::with_capacity(2 * SAMPLES), window: vec![0; pairs + 16] }
     }
 
     /// The median over every pair `i < j` of `n` points of the nonzero squared distances,
@@ -267,9 +268,10 @@ mod tests {
         let v: Vec<f32> = (0..1003).map(|i| ((i * 37) % 101) as f32).collect();
         // A window inside the values, the fallback's whole range, and one above every value.
         for (lo, hi) in [(10.0f32.to_bits(), 60.0f32.to_bits()), (1, u32::MAX), (200.0f32.to_bits(), u32::MAX)] {
-            // Room for the 8-lane stores of the AVX2 filter, so that path is the one tested;
-            // counts carried in from an earlier pass are added to.
-            let (mut a, mut b) = (vec![0u32; 1019], vec![0u32; 1019]);
+            // Room for the 16-lane stores of the AVX-512 filter (and the 8-lane ones of AVX2),
+            // so the machine's vector path is the one tested; counts carried in from an
+            // earlier pass are added to.
+            let (mut a, mut b) = (vec![0u32; 1022], vec![0u32; 1022]);
             let start = WindowCounts { zeros: 1, below: 2, inside: 3 };
             let (mut ca, mut cb) = (start, start);
             window_filter(&v, lo, hi, &mut a, &mut ca);
