@@ -20,10 +20,8 @@ fn a_short_demo_goes_through_a_real_daemon_and_produces_a_table() {
     // The demo writes one .rrd per split with the repository's .venv (rerun-sdk and the
     // package: scripts/test-python.sh), when it has them; test-all.sh requires it.
     let venv_python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
-    let with_viewer = Command::new(&venv_python)
-        .args(["-c", "import rerun, sentinel.view"])
-        .status()
-        .is_ok_and(|s| s.success());
+    let with_viewer =
+        Command::new(&venv_python).args(["-c", "import rerun, sentinel.view"]).status().is_ok_and(|s| s.success());
     if !with_viewer {
         assert!(
             std::env::var_os("SENTINEL_REQUIRE_PYTHON").is_none(),
