@@ -271,7 +271,7 @@ pub struct ComputeConfig {
 
 impl Default for ComputeConfig {
     fn default() -> Self {
-        ComputeConfig { threads: 1, precompute: true, keep_ready: true }
+        ComputeConfig { threads: 1, precompute: true, keep_ready: false }
     }
 }
 
@@ -692,7 +692,7 @@ mod tests {
         assert!(DaemonConfig::default().compute.precompute);
         assert!(!DaemonConfig::parse("[compute]\nprecompute = false", "f.toml").unwrap().compute.precompute);
         assert_eq!(DaemonConfig::parse("[compute]\nthreads = 2", "f.toml").unwrap().compute.threads, 2);
-        assert!(DaemonConfig::default().compute.keep_ready);
-        assert!(!DaemonConfig::parse("[compute]\nkeep_ready = false", "f.toml").unwrap().compute.keep_ready);
+        assert!(!DaemonConfig::default().compute.keep_ready);
+        assert!(DaemonConfig::parse("[compute]\nkeep_ready = true", "f.toml").unwrap().compute.keep_ready);
     }
 }
