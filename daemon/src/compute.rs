@@ -17,6 +17,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use keeper::{KeeperStats, Keepers, Schedule};
+use sentinel_core::stac::DEFAULT_MIN_PARALLEL_WORK;
 
 /// Why the pool could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -48,6 +49,8 @@ impl Drop for Pool {
 pub struct ComputePool {
     pool: Option<Arc<Pool>>,
     schedule: Option<Arc<Schedule>>,
+    /// `[compute] min_parallel_work`: checks smaller than this stay on the calling thread.
+    min_parallel_work: usize,
 }
 
 /// Marks a computation as running for the keepers until dropped (a panic included).
@@ -68,7 +71,7 @@ impl ComputePool {
     /// ready.
     pub fn new(threads: usize, keep_ready: bool) -> Result<Self, ComputeError> {
         if threads <= 1 {
-            return Ok(Self { pool: None, schedule: None });
+            return Ok(Self { pool: None, schedule: None, min_parallel_work: DEFAULT_MIN_PARALLEL_WORK });
         }
         let build = |current: bool| {
             let builder =
@@ -93,7 +96,19 @@ impl ComputePool {
             }
             Err(_) => Pool { pool: build(false).map_err(|cause| ComputeError { threads, cause })?, keepers: None },
         };
-        Ok(Self { pool: Some(Arc::new(pool)), schedule: None })
+        Ok(Self { pool: Some(Arc::new(pool)), schedule: None, min_parallel_work: DEFAULT_MIN_PARALLEL_WORK })
+    }
+
+    /// The same threads, splitting only checks of at least `work` (`n^2 D`:
+    /// [`sentinel_core::stac::StacWorkspace::set_min_parallel_work`]).
+    pub fn with_min_parallel_work(mut self, work: usize) -> Self {
+        self.min_parallel_work = work;
+        self
+    }
+
+    /// The least work (`n^2 D`) of a check split over the threads.
+    pub fn min_parallel_work(&self) -> usize {
+        self.min_parallel_work
     }
 
     /// The handle of one episode: the same threads, and the episode's own arrival schedule,
@@ -101,7 +116,11 @@ impl ComputePool {
     /// its next check is due. Called at BEGIN (allocates); dropping the handle forgets it.
     pub fn for_episode(&self) -> Self {
         let keepers = self.pool.as_ref().and_then(|p| p.keepers.as_ref());
-        Self { pool: self.pool.clone(), schedule: keepers.map(|k| k.schedule()) }
+        Self {
+            pool: self.pool.clone(),
+            schedule: keepers.map(|k| k.schedule()),
+            min_parallel_work: self.min_parallel_work,
+        }
     }
 
     /// Number of threads a check may use.

@@ -267,11 +267,21 @@ pub struct ComputeConfig {
     /// while one runs and around each episode's expected next check, parked otherwise:
     /// `crate::compute::keeper`) instead of sleeping in rayon between parallel sections.
     pub keep_ready: bool,
+    /// With `threads > 1`: the least work a check must have, `n^2 D` (`n = 2 B` pooled samples,
+    /// `D` the overlap dimension), to be split over the threads; smaller ones run on the
+    /// event-loop thread alone ([`sentinel_core::stac::DEFAULT_MIN_PARALLEL_WORK`]; 0 splits
+    /// every check of at least 128 pooled samples).
+    pub min_parallel_work: usize,
 }
 
 impl Default for ComputeConfig {
     fn default() -> Self {
-        ComputeConfig { threads: 1, precompute: true, keep_ready: false }
+        ComputeConfig {
+            threads: 1,
+            precompute: true,
+            keep_ready: false,
+            min_parallel_work: sentinel_core::stac::DEFAULT_MIN_PARALLEL_WORK,
+        }
     }
 }
 
@@ -694,5 +704,10 @@ mod tests {
         assert_eq!(DaemonConfig::parse("[compute]\nthreads = 2", "f.toml").unwrap().compute.threads, 2);
         assert!(!DaemonConfig::default().compute.keep_ready);
         assert!(DaemonConfig::parse("[compute]\nkeep_ready = true", "f.toml").unwrap().compute.keep_ready);
+        assert_eq!(DaemonConfig::default().compute.min_parallel_work, 1 << 25);
+        assert_eq!(
+            DaemonConfig::parse("[compute]\nmin_parallel_work = 0", "f.toml").unwrap().compute.min_parallel_work,
+            0
+        );
     }
 }

@@ -165,6 +165,7 @@ impl EpisodeState {
     pub fn set_compute(&mut self, compute: &ComputePool) {
         self.compute = compute.for_episode();
         self.workspace.set_parallel(compute.parallel());
+        self.workspace.set_min_parallel_work(compute.min_parallel_work());
     }
 
     /// Whether the previous batch is a borrowed request.

@@ -175,7 +175,8 @@ impl Daemon {
         log_calibration_report(&report, false);
         let vlm = VlmHub::start(&config.vlm, optional_dir(&config.recording.dir))?;
         // Built on the thread that serves checks, which becomes the pool's first member.
-        let compute = crate::compute::ComputePool::new(config.compute.threads, config.compute.keep_ready)?;
+        let compute = crate::compute::ComputePool::new(config.compute.threads, config.compute.keep_ready)?
+            .with_min_parallel_work(config.compute.min_parallel_work);
         let (ports, wake) = Ports::create(&config)?;
         let events = crate::events::EventPublisher::create(&ports.node, ports.names(), &config.events);
         let recorder = match optional_dir(&config.recording.dir) {

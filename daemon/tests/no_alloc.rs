@@ -138,10 +138,11 @@ fn serving_a_check_allocates_nothing_of_its_own() {
 
 #[test]
 fn serving_a_check_on_two_compute_threads_allocates_nothing_of_its_own() {
-    // B = 64: 128 pooled samples, enough for the kernels to split a check over the pool; 100
+    // B = 64: 128 pooled samples, enough for the kernels to split a check over the pool when
+    // min_parallel_work lets them (0: every such check); 100
     // checks, more than the 63 a rayon injector block holds, so handing work over through the
     // injector (rather than the loop thread's own queue) would be seen.
-    let config = "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[compute]\nthreads = 2\n";
+    let config = "[tasks]\ndir = \"\"\ncalibration_dir = \"\"\n[recording]\ndir = \"\"\n[compute]\nthreads = 2\nmin_parallel_work = 0\n";
     serve_counted_checks("threads2", config, 100, Duration::ZERO).shutdown();
 }
 

@@ -4,8 +4,10 @@
 //!
 //! `cargo bench -p sentinel-core --bench stac` prints criterion's estimates (rayon's global
 //! pool), then a summary table: min-of-N wall microseconds per query (all three distances) on a
-//! pool of one thread and of two, interleaved; the compute floor (3 B^2 D multiply-adds at the
-//! machine's single-thread SGEMM rate plus 3 B^2 exps at NumPy's float32 exp rate, both measured
+//! pool of one thread and of two, interleaved (the workspace's default `min_parallel_work`:
+//! shapes under it, the paper's three, run on one thread in both; `examples/stac_shapes.rs`
+//! forces the split); the compute floor (3 B^2 D multiply-adds at the machine's single-thread
+//! SGEMM rate plus 3 B^2 exps at NumPy's float32 exp rate, both measured
 //! now by `stac_numpy.py --floor`) and our one-thread time over it; the NumPy f32 and sklearn
 //! times on the very same inputs and their ratio to ours (set `SENTINEL_PYTHON` to a Python with
 //! numpy, scipy and scikit-learn; default `.venv/bin/python`; `SENTINEL_BENCH_NO_PYTHON=1` skips
@@ -19,76 +21,21 @@ use std::time::{Duration, Instant};
 use criterion::Criterion;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sentinel_core::stac::{BandwidthRule, ChunkBatch, GammaRule, OverlapGeometry, StacSettings, StacWorkspace};
+use sentinel_core::stac::{ChunkBatch, OverlapGeometry, StacWorkspace};
 
-struct Case {
-    name: String,
-    batch: usize,
-    h: usize,
-    k: usize,
-    action_dim: usize,
-    kept: Option<Vec<usize>>,
-    settings: StacSettings,
-}
+#[path = "../examples/common/mod.rs"]
+#[allow(dead_code)] // `data` is the examples'
+mod common;
 
-fn cases() -> Vec<Case> {
-    let paper = StacSettings { mmd_gamma: GammaRule::Median, kde_bandwidth: BandwidthRule::MaxEig };
-    vec![
-        Case { name: "pusht".into(), batch: 256, h: 16, k: 8, action_dim: 2, kept: None, settings: paper },
-        Case {
-            name: "close_box".into(),
-            batch: 32,
-            h: 16,
-            k: 4,
-            action_dim: 14,
-            kept: Some(vec![1, 2, 3, 4, 5, 6, 8, 9, 10, 11, 12, 13]),
-            settings: StacSettings { mmd_gamma: GammaRule::InverseDim, kde_bandwidth: BandwidthRule::Fixed(1.0) },
-        },
-        Case {
-            name: "push_chair".into(),
-            batch: 256,
-            h: 16,
-            k: 4,
-            action_dim: 7,
-            kept: Some(vec![1, 2, 3, 4, 5, 6]),
-            settings: paper,
-        },
-        Case { name: "stress".into(), batch: 256, h: 50, k: 25, action_dim: 32, kept: None, settings: paper },
-    ]
-}
+use common::{Shape as Case, issue_shapes as cases, sweep_shapes as sweeps};
 
-/// The issue's sweeps: B = 32..1024 at D = 16, D = 2..1024 at B = 256 (median / max_eig).
-fn sweeps() -> Vec<Case> {
-    let paper = StacSettings { mmd_gamma: GammaRule::Median, kde_bandwidth: BandwidthRule::MaxEig };
-    let by_b = [32, 64, 128, 512, 1024].map(|b| Case {
-        name: format!("B{b}_D16"),
-        batch: b,
-        h: 16,
-        k: 8,
-        action_dim: 2,
-        kept: None,
-        settings: paper,
-    });
-    let by_d = [2, 8, 32, 64, 128, 256, 384, 512, 520, 640, 768, 1024].map(|d| Case {
-        name: format!("B256_D{d}"),
-        batch: 256,
-        h: 2,
-        k: 1,
-        action_dim: d,
-        kept: None,
-        settings: paper,
-    });
-    by_b.into_iter().chain(by_d).collect()
-}
-
-/// Two bimodal batches whose modes drift a little between queries, like a policy's.
 fn batches(case: &Case, seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n = case.batch * case.h * case.action_dim;
+    let n = case.b * case.h * case.a;
     let mut make = |shift: f32| -> Vec<f32> {
         (0..n)
             .map(|i| {
-                let sample = i / (case.h * case.action_dim);
+                let sample = i / (case.h * case.a);
                 let mode = if sample.is_multiple_of(2) { 1.0 } else { -1.0 };
                 let g: f32 = (0..4).map(|_| rng.random::<f32>()).sum::<f32>() - 2.0;
                 mode + shift + 0.5 * g
@@ -193,7 +140,7 @@ fn python_us(script: &str, case: &Case, dir: &Path, prev: &[f32], curr: &[f32]) 
     let (p, c) = (dir.join(format!("{}-prev.f32", case.name)), dir.join(format!("{}-curr.f32", case.name)));
     write_f32(&p, prev);
     write_f32(&c, curr);
-    let kept = case.kept.clone().unwrap_or_else(|| (0..case.action_dim).collect());
+    let kept = case.kept.clone().unwrap_or_else(|| (0..case.a).collect());
     let kept: Vec<String> = kept.iter().map(|v| v.to_string()).collect();
     let out = Command::new(&python)
         .env("OPENBLAS_NUM_THREADS", "1")
@@ -201,7 +148,7 @@ fn python_us(script: &str, case: &Case, dir: &Path, prev: &[f32], curr: &[f32]) 
         .env("MKL_NUM_THREADS", "1")
         .arg(root.join("shared/benches").join(script))
         .args([&p, &c])
-        .args([case.batch, case.h, case.k, case.action_dim].map(|v| v.to_string()))
+        .args([case.b, case.h, case.k, case.a].map(|v| v.to_string()))
         .arg(kept.join(","))
         .arg(case.settings.mmd_gamma.to_string())
         .arg(case.settings.kde_bandwidth.to_string())
@@ -247,22 +194,22 @@ fn main() {
     }
     let mut rows = Vec::new();
     for (index, case) in all.iter().enumerate() {
-        let geometry = OverlapGeometry::new(case.h, case.k, case.action_dim, case.kept.as_deref()).unwrap();
+        let geometry = OverlapGeometry::new(case.h, case.k, case.a, case.kept.as_deref()).unwrap();
         let (prev, curr) = batches(case, 7);
-        let mut ws = StacWorkspace::new(geometry.clone(), case.batch);
-        let p = ChunkBatch::new(&prev, case.batch, &geometry).unwrap();
-        let c = ChunkBatch::new(&curr, case.batch, &geometry).unwrap();
+        let mut ws = StacWorkspace::new(geometry.clone(), case.b);
+        let p = ChunkBatch::new(&prev, case.b, &geometry).unwrap();
+        let c = ChunkBatch::new(&curr, case.b, &geometry).unwrap();
         if index < sweep_from {
             let mut run = || black_box(ws.distances(black_box(p), black_box(c), &case.settings).unwrap());
             criterion.bench_function(&format!("stac/{}", case.name), |b| b.iter(&mut run));
         }
-        let (b, d) = (case.batch as f64, geometry.dim() as f64);
+        let (b, d) = (case.b as f64, geometry.dim() as f64);
         let rounds = ((2e8 / (b * b * d.max(8.0))) as usize).clamp(9, 400);
         let t = min_wall_interleaved(&pools, rounds, || ws.distances(p, c, &case.settings).unwrap());
         let floor_us = floor.map(|(gf, exps)| (2.0 * 3.0 * b * b * d / (gf * 1e9) + 3.0 * b * b / exps) * 1e6);
         let numpy = python_us("stac_numpy.py", case, &dir, &prev, &curr);
         let sk = if index < sweep_from { python_us("stac_sklearn.py", case, &dir, &prev, &curr) } else { None };
-        rows.push((case.name.clone(), case.batch, geometry.dim(), t[0], t[1], floor_us, numpy, sk));
+        rows.push((case.name.clone(), case.b, geometry.dim(), t[0], t[1], floor_us, numpy, sk));
     }
     let _ = std::fs::remove_dir_all(&dir);
     let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.0}"));

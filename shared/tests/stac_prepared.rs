@@ -44,6 +44,7 @@ fn prepared_and_unprepared_distances_are_bit_identical() {
             for (threads, presort) in [(0, true), (1, true), (2, true), (0, false)] {
                 let mut ws = StacWorkspace::new(g.clone(), b);
                 ws.set_parallel(threads > 0);
+                ws.set_min_parallel_work(0);
                 ws.set_presort_median(presort);
                 // The daemon's order: after query q - 1's verdict, prepare it; then score q.
                 let step = |ws: &mut StacWorkspace, q: usize| {

@@ -37,6 +37,8 @@ fn results_are_bit_identical_for_any_thread_count() {
         let serial_rows = ws.distances_of_rows(p, &rows, c, &rows, &settings).unwrap();
         assert!(serial.mmd.is_finite() && serial.kl_forward.is_finite() && serial.kl_reverse.is_finite());
         ws.set_parallel(true);
+        // Every case split, small ones included (the default leaves them on the calling thread).
+        ws.set_min_parallel_work(0);
         for (threads, pool) in [1, 2, 3].iter().zip(&pools) {
             let got = pool.install(|| ws.distances(p, c, &settings)).unwrap();
             assert_eq!(bits(&got), bits(&serial), "B = {b}, D = {}, {threads} threads", g.dim());

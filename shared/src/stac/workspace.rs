@@ -130,6 +130,8 @@ pub struct StacWorkspace {
     presort_median: bool,
     /// Whether to split a query over the current rayon pool (see [`StacWorkspace::set_parallel`]).
     parallel: bool,
+    /// See [`StacWorkspace::set_min_parallel_work`].
+    min_parallel_work: usize,
 }
 
 /// The previous batch as the buffers hold it.
@@ -153,6 +155,12 @@ const DIST_ROWS: usize = 12;
 const SUM_ROWS: usize = 16;
 /// Pooled samples below which a query runs on the calling thread (the split costs more).
 const PARALLEL_MIN_POINTS: usize = 128;
+/// Default [`StacWorkspace::set_min_parallel_work`]: `n^2 D` (pooled samples squared times the
+/// dimension) below which a query runs on the calling thread even in a pool of several. Measured
+/// (docs/latency.md, "Two cores at 10 Hz"): below it a second thread saves little or nothing even
+/// back to back (pusht, n^2 D = 4.2 M; push_chair, 18.9 M) and at 10 Hz its wake-ups cost more
+/// than that; from B = 256, D = 128 (33.6 M) up it saves 10 to 25% back to back.
+pub const DEFAULT_MIN_PARALLEL_WORK: usize = 1 << 25;
 
 /// Runs `f(index, chunk)` over `data.chunks_mut(size)`, on the current rayon pool if `parallel`.
 fn for_chunks<T: Send>(parallel: bool, data: &mut [T], size: usize, f: impl Fn(usize, &mut [T]) + Sync + Send) {
@@ -258,14 +266,24 @@ fn scatter_into(parallel: bool, z: &[f32], m: usize, d: usize, zc: &mut [f32], o
     });
 }
 
+/// Coordinates per block of the panel transpose in [`centre_rows`] when a panel is too big
+/// for L1: a block of the destination (`TRANSPOSE_COORDS x TILE_COLS` floats) stays there.
+const TRANSPOSE_COORDS: usize = 16;
+/// Largest `D` whose panel (`D x TILE_COLS` floats, 32 KiB) [`centre_rows`] writes row by row.
+const FUSED_TRANSPOSE_MAX_D: usize = 256;
+
 /// `dst = src - mean` row by row (in float64, rounded once), each row's squared norm, and the
 /// centred rows again in panel-major order (see `kernels::panel_index`; the last panel's
-/// padding samples zero) in one pass: each row is written down its panel column while it is
-/// in L1 (the panel, `d x TILE_COLS`, stays there too), with no index arithmetic to check.
+/// padding samples zero). Up to [`FUSED_TRANSPOSE_MAX_D`] in one pass: each row is written down
+/// its panel column while it is in L1 (the panel stays there too). Above it a row's stores
+/// would land on `D` cache lines of a panel that no longer fits L1 (a tenth of a query at
+/// D = 800), so a panel's rows are centred first, then transposed in blocks of
+/// [`TRANSPOSE_COORDS`] coordinates, each block's stores within L1.
 fn centre_rows(src: &[f32], mean: &[f64], d: usize, dst: &mut [f32], norms: &mut [f32], panels: &mut [f32]) {
     let panel = kernels::TILE_COLS;
     let m = norms.len();
     let (src, dst) = (&src[..m * d], &mut dst[..m * d]);
+    let fused = d <= FUSED_TRANSPOSE_MAX_D;
     for (p, out) in panels.chunks_exact_mut(d * panel).take(m.div_ceil(panel)).enumerate() {
         let first = p * panel;
         let samples = panel.min(m - first);
@@ -275,13 +293,27 @@ fn centre_rows(src: &[f32], mean: &[f64], d: usize, dst: &mut [f32], norms: &mut
             }
         }
         let rows = src[first * d..(first + samples) * d].chunks_exact(d);
-        let targets = dst[first * d..(first + samples) * d].chunks_exact_mut(d);
-        for (l, ((s, t), norm)) in rows.zip(targets).zip(&mut norms[first..first + samples]).enumerate() {
+        let targets = &mut dst[first * d..(first + samples) * d];
+        for (l, ((s, t), norm)) in
+            rows.zip(targets.chunks_exact_mut(d)).zip(&mut norms[first..first + samples]).enumerate()
+        {
             t.copy_from_slice(s);
             kernels::centre(t, mean);
             *norm = kernels::dot_f32(t, t) as f32;
-            for (o, &v) in out.chunks_exact_mut(panel).zip(t.iter()) {
-                o[l] = v;
+            if fused {
+                for (o, &v) in out.chunks_exact_mut(panel).zip(t.iter()) {
+                    o[l] = v;
+                }
+            }
+        }
+        if !fused {
+            for c0 in (0..d).step_by(TRANSPOSE_COORDS) {
+                let block = &mut out[c0 * panel..(c0 + TRANSPOSE_COORDS).min(d) * panel];
+                for (l, row) in targets.chunks_exact(d).enumerate() {
+                    for (o, &v) in block.chunks_exact_mut(panel).zip(&row[c0..]) {
+                        o[l] = v;
+                    }
+                }
             }
         }
     }
@@ -335,6 +367,7 @@ impl StacWorkspace {
             prepared: false,
             presort_median: true,
             parallel: true,
+            min_parallel_work: DEFAULT_MIN_PARALLEL_WORK,
             geometry,
             max_batch,
         }
@@ -359,9 +392,19 @@ impl StacWorkspace {
         self.parallel = parallel;
     }
 
+    /// The least work (`n^2 D`, `n` the pooled samples) a query must have for
+    /// [`StacWorkspace::set_parallel`] to split it ([`DEFAULT_MIN_PARALLEL_WORK`]; 0 splits
+    /// every query of at least 128 pooled samples). The bits are the same either way.
+    pub fn set_min_parallel_work(&mut self, work: usize) {
+        self.min_parallel_work = work;
+    }
+
     /// Whether this query's work would be split (see [`StacWorkspace::set_parallel`]).
     fn split(&self, n: usize) -> bool {
-        self.parallel && n >= PARALLEL_MIN_POINTS && rayon::current_num_threads() > 1
+        self.parallel
+            && n >= PARALLEL_MIN_POINTS
+            && n.saturating_mul(n).saturating_mul(self.geometry.dim()) >= self.min_parallel_work
+            && rayon::current_num_threads() > 1
     }
 
     /// The three distances between all samples of `prev` (its tail) and `curr` (its head).
