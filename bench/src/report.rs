@@ -45,6 +45,10 @@ pub struct Run {
     /// The daemon's `[compute] threads`.
     #[serde(default = "one")]
     pub threads: usize,
+    /// Whether the daemon split this run's checks over its threads (`threads > 1` and the
+    /// check's `n^2 D` at least `[compute] min_parallel_work`); false: one thread computed them.
+    #[serde(default)]
+    pub split: bool,
     /// Whether the client checked asynchronously (`submit` then `verdict`; `rtt_us` is then
     /// submit -> verdict ready).
     #[serde(default)]
@@ -363,7 +367,17 @@ pub fn targets(runs: &[Run]) -> Vec<Target> {
                         "{config}, {client} client, 10 Hz, {mode}: 2 threads never worse than 1 (round trip p50 and p99)"
                     ),
                     measured: rtt(1).zip(rtt(2)).map_or("not measured".into(), |(one, two)| {
-                        format!("p50 {:.0} -> {:.0} us, p99 {:.0} -> {:.0} us", one.p50, two.p50, one.p99, two.p99)
+                        let split = find_variant(runs, config, client, 2, asynchronous).is_some_and(|r| r.split);
+                        let path = if split {
+                            ""
+                        } else {
+                            " (not split: under 128 pooled samples or [compute] min_parallel_work, both rows \
+                             compute on one thread, so the difference is the machine's noise)"
+                        };
+                        format!(
+                            "p50 {:.0} -> {:.0} us, p99 {:.0} -> {:.0} us{path}",
+                            one.p50, two.p50, one.p99, two.p99
+                        )
                     }),
                     met: rtt(1).zip(rtt(2)).map(|(one, two)| two.p50 <= one.p50 && two.p99 <= one.p99),
                 });

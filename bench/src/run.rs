@@ -450,6 +450,22 @@ fn run_case(case: &Case, options: &Options, pool: &Path, dir: &Path, python: Opt
     Ok(merged)
 }
 
+/// Whether the daemon splits `case`'s checks over its threads: `threads > 1`, at least 128
+/// pooled samples, and `n^2 D` at least `[compute] min_parallel_work` (the default, or what
+/// `--daemon-toml` sets).
+fn splits(case: &Case, daemon_toml: Option<&str>) -> Result<bool> {
+    let mut min_work = sentinel_core::stac::DEFAULT_MIN_PARALLEL_WORK;
+    if let Some(text) = daemon_toml {
+        let table: toml::Table = text.parse().context("--daemon-toml")?;
+        if let Some(v) = table.get("compute").and_then(|c| c.get("min_parallel_work")).and_then(toml::Value::as_integer)
+        {
+            min_work = usize::try_from(v).unwrap_or(0);
+        }
+    }
+    let dim = case.config.geometry()?.dim();
+    Ok(case.threads > 1 && sentinel_core::stac::splits_over_threads(2 * case.config.batch, dim, min_work))
+}
+
 fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Option<String>) -> Run {
     let s = &merged.samples;
     let rtt = Percentiles::of(&s.rtt_us);
@@ -485,6 +501,7 @@ fn summarise(case: &Case, merged: &Merged, in_process: Option<&[f64]>, note: Opt
         in_process_us: Percentiles::of(in_process.unwrap_or(&s.in_process_us)),
         in_process_numpy_us: None,
         threads: case.threads,
+        split: false,
         asynchronous: case.asynchronous,
         precompute: case.precompute,
         submit_us: Percentiles::of(&s.submit_us),
@@ -647,6 +664,7 @@ pub fn run(options: &Options) -> Result<Report> {
         };
         eprintln!("sentinel-bench:   done in {:.1} s", started.elapsed().as_secs_f64());
         let mut run = summarise(case, &merged, in_process, note);
+        run.split = splits(case, options.daemon_toml.as_deref())?;
         run.in_process_numpy_us = numpy.and_then(Percentiles::of);
         panels.push(panel(&run, &merged, in_process));
         runs.push(run);

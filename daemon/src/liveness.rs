@@ -66,6 +66,8 @@ impl Drop for LivenessWatcher {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
+            // It waits for its next period parked: wake it so the drop does not wait that long.
+            t.thread().unpark();
             let _ = t.join();
         }
     }
@@ -224,10 +226,12 @@ fn watch(config: Config, period: Duration, stop: Arc<AtomicBool>, sender: Sender
         if reserve.len() < FD_RESERVE {
             refill(&mut reserve);
         }
-        // Sleep in small steps so shutdown does not wait a whole period.
+        // Parked until the next period (one wake-up per period, not a poll of the stop flag:
+        // an idle daemon should not wake a core 100 times a second); the drop unparks it.
         let until = started + period;
-        while !stop.load(Ordering::Relaxed) && Instant::now() < until {
-            std::thread::sleep(Duration::from_millis(10).min(period));
+        while !stop.load(Ordering::Relaxed) {
+            let Some(left) = until.checked_duration_since(Instant::now()).filter(|d| !d.is_zero()) else { break };
+            std::thread::park_timeout(left);
         }
     }
 }

@@ -34,4 +34,4 @@ mod workspace;
 
 pub use geometry::{BatchShapeError, ChunkBatch, GeometryError, OverlapGeometry, Side};
 pub use settings::{BandwidthRule, GammaRule, RuleError, StacSettings};
-pub use workspace::{DEFAULT_MIN_PARALLEL_WORK, StacDistances, StacError, StacWorkspace};
+pub use workspace::{DEFAULT_MIN_PARALLEL_WORK, StacDistances, StacError, StacWorkspace, splits_over_threads};

@@ -162,6 +162,12 @@ const PARALLEL_MIN_POINTS: usize = 128;
 /// than that; from B = 256, D = 128 (33.6 M) up it saves 10 to 25% back to back.
 pub const DEFAULT_MIN_PARALLEL_WORK: usize = 1 << 25;
 
+/// Whether a query of `pooled` samples (both batches) of dimension `dim` is split over a pool of
+/// several threads under `min_parallel_work` ([`StacWorkspace::set_min_parallel_work`]).
+pub fn splits_over_threads(pooled: usize, dim: usize, min_parallel_work: usize) -> bool {
+    pooled >= PARALLEL_MIN_POINTS && pooled.saturating_mul(pooled).saturating_mul(dim) >= min_parallel_work
+}
+
 /// Runs `f(index, chunk)` over `data.chunks_mut(size)`, on the current rayon pool if `parallel`.
 fn for_chunks<T: Send>(parallel: bool, data: &mut [T], size: usize, f: impl Fn(usize, &mut [T]) + Sync + Send) {
     use rayon::prelude::*;
@@ -402,8 +408,7 @@ impl StacWorkspace {
     /// Whether this query's work would be split (see [`StacWorkspace::set_parallel`]).
     fn split(&self, n: usize) -> bool {
         self.parallel
-            && n >= PARALLEL_MIN_POINTS
-            && n.saturating_mul(n).saturating_mul(self.geometry.dim()) >= self.min_parallel_work
+            && splits_over_threads(n, self.geometry.dim(), self.min_parallel_work)
             && rayon::current_num_threads() > 1
     }
 
