@@ -41,11 +41,15 @@ cp target/release/sentineld "$stage/scripts/sentineld"
 # The CLI's plots (plotters' `ttf`, through font-kit) link fontconfig and freetype, which are not
 # in the manylinux policy: for the wheel, fontconfig is loaded with dlopen when a plot needs a
 # system font (RUST_FONTCONFIG_DLOPEN) and freetype is compiled in from its bundled sources
-# (FREETYPE2_NO_PKG_CONFIG). Its own target folder, so these settings never rebuild the shared
-# target/release (the first build there takes a few minutes; later ones are incremental).
-CARGO_TARGET_DIR="$root/target/wheel" RUST_FONTCONFIG_DLOPEN=1 FREETYPE2_NO_PKG_CONFIG=1 \
+# (FREETYPE2_NO_PKG_CONFIG). Built in target/release beside sentineld and the extension, so the
+# dependencies they share are compiled once (a clean clone's CI run compiled them twice, in a
+# target folder of its own, 5 to 7 min). Two costs of that: target/release/sentinel is then
+# this build, without the demo, until the next default build (scripts/demo.sh makes one), and
+# the settings above rebuild the font crates (about a minute) whenever a build there switches
+# between them and the default.
+RUST_FONTCONFIG_DLOPEN=1 FREETYPE2_NO_PKG_CONFIG=1 \
     cargo build --quiet --release -p sentinel-cli --no-default-features --bin sentinel
-cp target/wheel/release/sentinel "$stage/scripts/sentinel"
+cp target/release/sentinel "$stage/scripts/sentinel"
 strip --strip-all "$stage/scripts/sentineld" "$stage/scripts/sentinel"
 chmod 0755 "$stage/scripts/sentineld" "$stage/scripts/sentinel"
 
