@@ -111,16 +111,17 @@ impl ComputePool {
         self.min_parallel_work
     }
 
-    /// The handle of one episode: the same threads, and the episode's own arrival schedule,
-    /// learnt from its checks ([`ComputePool::run_check`]), so the keepers are spinning when
-    /// its next check is due. Called at BEGIN (allocates); dropping the handle forgets it.
-    pub fn for_episode(&self) -> Self {
-        let keepers = self.pool.as_ref().and_then(|p| p.keepers.as_ref());
-        Self {
-            pool: self.pool.clone(),
-            schedule: keepers.map(|k| k.schedule()),
-            min_parallel_work: self.min_parallel_work,
-        }
+    /// The handle of one episode whose checks pool `pooled` samples of dimension `dim`: the
+    /// same threads, and the episode's own arrival schedule, learnt from its checks
+    /// ([`ComputePool::run_check`]), so the keepers are spinning when its next check is due.
+    /// An episode whose checks are under `min_parallel_work` gets no threads (and no keepers
+    /// spinning for it): its checks run on the calling thread alone. Called at BEGIN
+    /// (allocates); dropping the handle forgets it.
+    pub fn for_episode(&self, pooled: usize, dim: usize) -> Self {
+        let splits = sentinel_core::stac::splits_over_threads(pooled, dim, self.min_parallel_work);
+        let pool = self.pool.clone().filter(|_| splits);
+        let keepers = pool.as_ref().and_then(|p| p.keepers.as_ref());
+        Self { schedule: keepers.map(|k| k.schedule()), pool, min_parallel_work: self.min_parallel_work }
     }
 
     /// Number of threads a check may use.
@@ -213,10 +214,28 @@ mod tests {
     }
 
     #[test]
+    fn an_episode_under_min_parallel_work_gets_no_threads() {
+        std::thread::spawn(|| {
+            let pool = ComputePool::new(2, false).unwrap();
+            // pusht (n = 512, D = 16: 4.2e6) and B = 256 at D = 128 (3.4e7), default 2^25.
+            let small = pool.for_episode(512, 16);
+            assert!(!small.parallel());
+            assert_eq!(small.run(rayon::current_num_threads), 2, "still on the pool's member thread");
+            assert_eq!(small.threads(), 1);
+            let big = pool.for_episode(512, 128);
+            assert!(big.parallel());
+            assert_eq!(big.threads(), 2);
+            assert!(pool.clone().with_min_parallel_work(0).for_episode(512, 16).parallel());
+        })
+        .join()
+        .unwrap();
+    }
+
+    #[test]
     fn kept_ready_members_take_work_and_learn_a_cadence() {
         std::thread::spawn(|| {
-            let pool = ComputePool::new(2, true).unwrap();
-            let episode = pool.for_episode();
+            let pool = ComputePool::new(2, true).unwrap().with_min_parallel_work(0);
+            let episode = pool.for_episode(512, 16);
             // Checks 5 ms apart until a window opened before one (how soon depends on the
             // machine's load: a keeper descheduled while spinning backs off for a second).
             for _ in 0..400 {

@@ -163,8 +163,8 @@ impl EpisodeState {
     /// Computes this episode's distances on `compute`'s threads (the pool's handle for this
     /// episode, with its arrival schedule: done at BEGIN, it allocates nothing per check).
     pub fn set_compute(&mut self, compute: &ComputePool) {
-        self.compute = compute.for_episode();
-        self.workspace.set_parallel(compute.parallel());
+        self.compute = compute.for_episode(2 * self.batch, self.geometry.dim());
+        self.workspace.set_parallel(self.compute.parallel());
         self.workspace.set_min_parallel_work(compute.min_parallel_work());
     }
 
