@@ -7,9 +7,11 @@
 //! built, so the check path still allocates nothing. Results are bit-identical for any thread
 //! count (the core cuts the work into fixed blocks and adds their partial sums in block order).
 //!
-//! The other members do not sleep in rayon between checks: each runs a keeper
-//! ([`keeper`], `[compute] keep_ready`) that spins while a check or a preparation runs and
-//! around each episode's expected next check, and parks otherwise.
+//! Only episodes whose checks reach `[compute] min_parallel_work` get the pool
+//! ([`ComputePool::for_episode`]); the others compute on the loop thread alone. Between checks
+//! the other members sleep in rayon, or, with `[compute] keep_ready` (off by default), each runs
+//! a keeper ([`keeper`]) that spins while a check or a preparation runs and around each
+//! episode's expected next check, and parks otherwise.
 
 pub mod keeper;
 

@@ -476,33 +476,15 @@ fn write_strip(path: &Path, frames: &[u8], cells: &[StripCell], title: &str) -> 
 /// One Rerun file per split (`<dir>/<split>.rrd`) of the test episodes, written by the Python
 /// viewer (`python -m sentinel.view`, rerun-sdk: docs/observe.md, "Rerun") with the demo's
 /// calibration; frames JPEG-compressed, one per query, to keep the files small. The Python is
-/// `SENTINEL_PYTHON`, else a `python3` beside this executable, else `python3` on PATH (as
-/// `sentinel view` finds it). Returns one line per file written, or the one line saying why
+/// the one `sentinel view` runs (`sentinel_launcher::viewer::ViewerPython`). Returns one line per file written, or the one line saying why
 /// none was (no such Python, no `sentinel.view` or rerun-sdk in it, or the viewer failed).
 pub fn rerun_files(dir: &Path, test_dirs: &[(String, std::path::PathBuf)], calibration: &Path) -> Vec<String> {
     use std::process::Command;
-    let python = std::env::var_os("SENTINEL_PYTHON")
-        .filter(|p| !p.is_empty())
-        .map(std::path::PathBuf::from)
-        .or_else(|| {
-            let beside = std::env::current_exe().ok()?.parent()?.join("python3");
-            beside.is_file().then_some(beside)
-        })
-        .unwrap_or_else(|| "python3".into());
-    let probe = "import importlib.util as u, sys\n\
-                 try:\n    ok = u.find_spec('sentinel.view') is not None and u.find_spec('rerun') is not None\n\
-                 except ImportError:\n    ok = False\nsys.exit(0 if ok else 3)";
-    match Command::new(&python).args(["-c", probe]).output() {
-        Ok(out) if out.status.success() => {}
-        Ok(_) => {
-            return vec![format!(
-                "no .rrd written: {} cannot import sentinel.view and rerun-sdk \
-                 (pip install 'sentinel-robot-monitor[view]', or set SENTINEL_PYTHON)",
-                python.display()
-            )];
-        }
-        Err(e) => return vec![format!("no .rrd written: cannot run {} ({e}); set SENTINEL_PYTHON", python.display())],
+    let viewer = sentinel_launcher::viewer::ViewerPython::find();
+    if let Err(why) = viewer.probe() {
+        return vec![format!("no .rrd written: {why}")];
     }
+    let python = &viewer.path;
     let mut notes = Vec::new();
     for split in Split::ALL {
         let dirs: Vec<&std::path::PathBuf> =
@@ -512,7 +494,7 @@ pub fn rerun_files(dir: &Path, test_dirs: &[(String, std::path::PathBuf)], calib
         }
         let out = dir.join(format!("{}.rrd", split.name()));
         let frame_stride = EXEC_HORIZON.to_string();
-        let run = Command::new(&python)
+        let run = Command::new(python)
             .args(["-m", "sentinel.view", "--rrd"])
             .arg(&out)
             .arg("--calibration")

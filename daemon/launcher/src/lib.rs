@@ -9,6 +9,8 @@
 //!   that nothing here links the daemon;
 //! - [`find_sentineld`]: the binary, from an explicit path, `$SENTINELD_BIN`, or beside the
 //!   running executable (and one folder up: test executables live in `target/<profile>/deps`);
+//! - [`viewer::ViewerPython`]: the Python that runs the Rerun viewer, found and probed once
+//!   for `sentinel view` and the demo's `.rrd` files;
 //! - [`Launch`]: writes the config into a folder, spawns the daemon with its log in that
 //!   folder, and optionally waits until it serves; the [`Daemon`] it gives is stopped on drop
 //!   (SIGTERM, then SIGKILL after 10 s), so the daemon removes its shared memory itself.
@@ -16,6 +18,8 @@
 //! A crate of its own rather than a module of `sentinel-client`: the client library that
 //! policies link stays free of process management, and nothing here links the daemon's code
 //! (the tests start the real binary).
+
+pub mod viewer;
 
 use std::io::Read;
 use std::os::unix::process::CommandExt;

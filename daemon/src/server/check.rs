@@ -149,49 +149,44 @@ impl Daemon {
         if let Err(e) = active.send_copy(verdict) {
             tracing::warn!(error = ?e, "cannot answer a check");
         }
-        let Some(episode) = episode else {
-            // Unknown episode: nobody to wake but the sender, who polls on its slice.
-            if !resend {
-                crate::events::publish_check(&mut self.events, header.episode_id, "", &verdict);
+        // Only the episode's owner is woken: a check naming no open episode, or sent by another
+        // client, is answered on its request, which its sender polls.
+        let not_owner = matches!(&result, Err(r) if r.code == ErrorCode::NotOwner);
+        if let Some(episode) = episode.as_deref_mut().filter(|_| !not_owner) {
+            let client_id = episode.client;
+            if fresh {
+                episode.remember_verdict(&verdict);
+                let limit = self.config.service.held_requests_per_client;
+                let client = self.clients.get_mut(&client_id);
+                let held = client.as_ref().map_or(0, |c| c.held);
+                let hold = episode.holds_request() || held < limit;
+                let (was, now) = episode.keep_previous(active, hold);
+                if let Some(c) = client {
+                    c.held = c.held + now as usize - was as usize;
+                }
+                // What the next query needs from this batch alone is precomputed when the loop
+                // has nothing else to serve (`Daemon::prepare_one`).
+                if self.config.compute.precompute && !episode.prepare_queued {
+                    episode.prepare_queued = true;
+                    self.awaiting_prepare.push_back(header.episode_id);
+                }
+            } else {
+                drop(active); // released before the wake-up, so the client can loan it again
             }
-            return;
-        };
-        let client_id = episode.client;
-        if matches!(&result, Err(r) if r.code == ErrorCode::NotOwner) {
-            // The owner asked nothing; the sender polls on its request.
-            if !resend {
-                crate::events::publish_check(&mut self.events, header.episode_id, &episode.task, &verdict);
+            // Through the field, not `notify_client`: `episode` still borrows `self.episodes`.
+            if let Some(n) = self.clients.get(&client_id).and_then(|c| c.notifier.as_ref()) {
+                let _ = n.notify();
             }
-            return;
-        }
-        if fresh {
-            episode.remember_verdict(&verdict);
-            let limit = self.config.service.held_requests_per_client;
-            let client = self.clients.get_mut(&client_id);
-            let held = client.as_ref().map_or(0, |c| c.held);
-            let hold = episode.holds_request() || held < limit;
-            let (was, now) = episode.keep_previous(active, hold);
-            if let Some(c) = client {
-                c.held = c.held + now as usize - was as usize;
-            }
-            // What the next query needs from this batch alone is precomputed when the loop
-            // has nothing else to serve (`Daemon::prepare_one`).
-            if self.config.compute.precompute && !episode.prepare_queued {
-                episode.prepare_queued = true;
-                self.awaiting_prepare.push_back(header.episode_id);
-            }
-        } else {
-            drop(active);
-        }
-        // Through the field, not `notify_client`: `episode` still borrows `self.episodes`.
-        if let Some(n) = self.clients.get(&client_id).and_then(|c| c.notifier.as_ref()) {
-            let _ = n.notify();
         }
         // The observation stream, after the answer and the wake-up, so the client never waits for it.
         if !resend {
-            crate::events::publish_check(&mut self.events, header.episode_id, &episode.task, &verdict);
+            let task = episode.as_deref().map_or("", |e| e.task.as_str());
+            crate::events::publish_check(&mut self.events, header.episode_id, task, &verdict);
         }
-        if fresh && let Some(answer) = episode.vlm.as_ref().and_then(|link| link.new_answer(&verdict)) {
+        if fresh
+            && let Some(episode) = episode.as_deref()
+            && let Some(answer) = episode.vlm.as_ref().and_then(|link| link.new_answer(&verdict))
+        {
             crate::events::publish_vlm_answer(&mut self.events, episode, header.query_index, &answer);
         }
         tracing::trace!(
